@@ -1,0 +1,161 @@
+"""Competition between the IL actor and the RL actor (paper s.3.4; REFERENCE s.2).
+
+Every training iteration each actor's mean trajectory is scored; the scores
+are accumulated. Every ``every_n_steps`` iterations the accumulated scores,
+averaged over ranks, are compared. With ``D = |S_il - S_rl|``:
+
+* ``D <= min_gap``: keep both;
+* ``min_gap < D < max_gap``: soft merge, ``loser = p * loser + (1 - p) * winner``;
+* ``D >= max_gap``: the loser's exchanged modules are replaced by the winner's.
+
+Only the modules named in ``modules`` are exchanged (the release's set by
+default). The decision depends only on all-reduced scores and the arithmetic is
+deterministic, so under DDP the weights stay bit-identical on every rank.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from torch import Tensor, nn
+
+from coirl.rewards import competition_score
+
+RELEASE_MODULES: tuple[str, ...] = (
+    "latent.view_queries",
+    "latent.view_decoders",
+    "latent.position_encoder",
+    "waypoint_queries",
+    "waypoint_decoder",
+    "planning_head",
+)
+KEEP, MERGE, REPLACE = "keep", "merge", "replace"
+
+
+def exchanged_tensors(actor: nn.Module, name: str) -> list[Tensor]:
+    """Parameters and buffers of ``actor``'s submodule (or parameter) ``name``, in a fixed order."""
+    try:
+        mod = actor.get_submodule(name)
+    except AttributeError:
+        mod = None
+    if isinstance(mod, nn.Module):
+        return [t for _, t in sorted(mod.named_parameters(), key=lambda kv: kv[0])] + [
+            t for _, t in sorted(mod.named_buffers(), key=lambda kv: kv[0])
+        ]
+    try:
+        return [actor.get_parameter(name)]
+    except AttributeError:
+        raise ValueError(f"Competition.modules: the actor has no module or parameter named {name!r}") from None
+
+
+def decide(score_il: float, score_rl: float, min_gap: float, max_gap: float) -> tuple[str, str | None]:
+    """(action, winner) for the accumulated scores; winner is None when kept."""
+    gap = abs(score_il - score_rl)
+    if gap <= min_gap:
+        return KEEP, None
+    winner = "il" if score_il > score_rl else "rl"
+    return (REPLACE if gap >= max_gap else MERGE), winner
+
+
+@torch.no_grad()
+def exchange(winner: nn.Module, loser: nn.Module, modules: list[str], action: str, p: float) -> None:
+    """Merge or replace ``loser``'s exchanged modules with ``winner``'s, in place."""
+    for name in modules:
+        for w, l in zip(exchanged_tensors(winner, name), exchanged_tensors(loser, name), strict=True):
+            if action == REPLACE or not torch.is_floating_point(l):
+                l.copy_(w)
+            else:
+                l.mul_(p).add_(w, alpha=1.0 - p)
+
+
+class Competition(pl.Callback):
+    """Competitive exchange of knowledge between the two actors."""
+
+    def __init__(
+        self,
+        every_n_steps: int = 100,
+        min_gap: float = 1.0,
+        max_gap: float = 10.0,
+        p: float = 0.5,
+        modules: list[str] | None = None,
+        score: str = "reward",
+    ) -> None:
+        if every_n_steps < 1:
+            raise ValueError(f"Competition.every_n_steps={every_n_steps} must be >= 1")
+        if not min_gap <= max_gap:
+            raise ValueError(f"Competition: min_gap={min_gap} must not exceed max_gap={max_gap}")
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"Competition.p={p} must lie in [0, 1]")
+        if score not in ("reward", "release"):
+            raise ValueError(f"Competition.score={score!r} is not one of reward, release")
+        self.every_n_steps = every_n_steps
+        self.min_gap = min_gap
+        self.max_gap = max_gap
+        self.p = p
+        self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
+        self.score = score
+        self.acc = {"il": 0.0, "rl": 0.0}
+        self.wins = {"il": 0, "rl": 0}
+        self.comparisons = 0
+        self.history: list[dict[str, Any]] = []
+
+    # -------------------------------------------------------------- checks
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        actors = getattr(pl_module, "actors", {})
+        if "il" not in actors or "rl" not in actors:
+            raise ValueError(
+                f"Competition needs an IL and an RL actor; strategy {pl_module.hparams.get('strategy')!r} has {list(actors)}"
+            )
+        for name in self.modules:
+            a, b = exchanged_tensors(actors["il"], name), exchanged_tensors(actors["rl"], name)
+            if [t.shape for t in a] != [t.shape for t in b]:
+                raise ValueError(f"Competition.modules: {name!r} has different shapes in the IL and RL actors")
+
+    # ------------------------------------------------------------ training
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        plans = outputs["plans"]
+        for name in ("il", "rl"):
+            s = competition_score(plans[name], batch, pl_module.reward_cfg, kind=self.score)
+            self.acc[name] += float(s.mean())
+        if trainer.global_step % self.every_n_steps == 0:
+            self.compare(trainer, pl_module)
+
+    def compare(self, trainer: pl.Trainer | None, pl_module: pl.LightningModule) -> tuple[str, str | None]:
+        """Reduce the accumulated scores over ranks, decide, exchange, reset."""
+        scores = torch.tensor([self.acc["il"], self.acc["rl"]], dtype=torch.float64, device=pl_module.device)
+        if trainer is not None and trainer.world_size > 1:
+            scores = trainer.strategy.reduce(scores, reduce_op="mean")
+        s_il, s_rl = float(scores[0]), float(scores[1])
+        action, winner = decide(s_il, s_rl, self.min_gap, self.max_gap)
+        if winner is not None:
+            loser = "rl" if winner == "il" else "il"
+            exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)
+            self.wins[winner] += 1
+        self.comparisons += 1
+        step = trainer.global_step if trainer is not None else self.comparisons
+        self.history.append({"step": step, "score_il": s_il, "score_rl": s_rl, "action": action, "winner": winner})
+        if trainer is not None:
+            pl_module.log_dict(
+                {
+                    "competition/wins_il": float(self.wins["il"]),
+                    "competition/wins_rl": float(self.wins["rl"]),
+                    "competition/score_gap": s_il - s_rl,
+                    "competition/action": {KEEP: 0.0, MERGE: 1.0, REPLACE: 2.0}[action],
+                },
+                on_step=True,
+                on_epoch=False,
+            )
+        self.acc = {"il": 0.0, "rl": 0.0}
+        return action, winner
+
+    # --------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        return {"acc": dict(self.acc), "wins": dict(self.wins), "comparisons": self.comparisons, "history": list(self.history)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.acc = dict(state_dict["acc"])
+        self.wins = dict(state_dict["wins"])
+        self.comparisons = int(state_dict["comparisons"])
+        self.history = list(state_dict.get("history", []))

@@ -1,0 +1,186 @@
+"""The ``coirl`` command.
+
+* ``coirl fit|validate|test|predict --config FILE [--config OVERLAY ...]``:
+  LightningCLI (parser_mode omegaconf) over :class:`CoIRLModule` and
+  :class:`NuScenesDataModule`. A config whose first lines say
+  ``# base: <path>`` is read on top of that base (paths relative to the
+  config), so one ablation file is one paper row.
+* ``coirl data synth|prepare|longtail``: the data tools.
+
+Errors the user can fix (unknown key, missing file, empty dataroot) print one
+line ``coirl: error: ...`` and exit 2; ``COIRL_DEBUG=1`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+from pathlib import Path
+
+BASE_RE = re.compile(r"^#\s*base:\s*(\S+)\s*$")
+
+
+class UserError(Exception):
+    """An error caused by the command line or the input files: printed as one line."""
+
+
+def config_bases(path: str, seen: tuple[str, ...] = ()) -> list[str]:
+    """The chain of configs to read for ``path``: its ``# base:`` ancestors first, then itself."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"config file not found: {path}")
+    key = str(p.resolve())
+    if key in seen:
+        raise UserError(f"config {path}: '# base:' chain loops back to itself")
+    chain: list[str] = []
+    with p.open() as f:
+        for line in f:
+            if not line.startswith("#"):
+                break
+            m = BASE_RE.match(line.strip())
+            if m:
+                chain += config_bases(str(p.parent / m.group(1)), (*seen, key))
+    return [*chain, str(p)]
+
+
+def expand_configs(argv: list[str]) -> list[str]:
+    """Replace each ``--config FILE`` by its base chain (``--config`` per file)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--config" and i + 1 < len(argv):
+            for c in config_bases(argv[i + 1]):
+                out += ["--config", c]
+            i += 2
+            continue
+        if arg.startswith("--config="):
+            for c in config_bases(arg.split("=", 1)[1]):
+                out += ["--config", c]
+            i += 1
+            continue
+        out.append(arg)
+        i += 1
+    return out
+
+
+def _lightning_cli(argv: list[str]) -> None:
+    from lightning.pytorch.cli import LightningCLI
+
+    from coirl.datamodules import NuScenesDataModule
+    from coirl.module import CoIRLModule
+
+    class CoIRLCLI(LightningCLI):
+        def add_arguments_to_parser(self, parser) -> None:
+            parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
+
+        def before_fit(self) -> None:
+            _check_ckpt(self)
+
+        def before_validate(self) -> None:
+            _check_ckpt(self)
+
+        def before_test(self) -> None:
+            _check_ckpt(self)
+
+        def before_predict(self) -> None:
+            _check_ckpt(self)
+
+        def after_fit(self) -> None:
+            if self.config[self.subcommand].get("test_after_fit"):
+                self.trainer.test(self.model, datamodule=self.datamodule)
+
+    CoIRLCLI(
+        CoIRLModule,
+        NuScenesDataModule,
+        args=argv,
+        parser_kwargs={"parser_mode": "omegaconf", "exit_on_error": False},
+        save_config_kwargs={"overwrite": True},
+        auto_configure_optimizers=False,
+    )
+
+
+def _check_ckpt(cli) -> None:
+    ckpt = cli.config[cli.subcommand].get("ckpt_path")
+    if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not os.path.isfile(ckpt):
+        raise UserError(f"checkpoint not found: {ckpt} (--ckpt_path)")
+
+
+def _data_cli(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="coirl data", description="synthetic world, preparation, long-tail subsets")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("synth", help="write a synthetic world in the nuScenes format")
+    s.add_argument("--out", required=True)
+    s.add_argument("--preset", default="demo", choices=["demo", "bench"])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--scenes", type=int, default=None)
+    s.add_argument("--image-size", default=None, help="WxH, e.g. 400x224")
+    s.add_argument("--version", default="v1.0-synth")
+    s.add_argument("--workers", type=int, default=None)
+    s.add_argument("--overwrite", action="store_true")
+    p = sub.add_parser("prepare", help="build the per-sample cache through nuscenes-devkit")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=None)
+    lt = sub.add_parser("longtail", help="the paper's symmetric long-tail subsets from prediction files")
+    lt.add_argument("--pred", action="append", required=True, help="prediction JSON written by `coirl test` (repeat)")
+    lt.add_argument("--kind", required=True, choices=["l2", "collision"])
+    lt.add_argument("--out", required=True)
+    lt.add_argument("--actor", default="il")
+    args = parser.parse_args(argv)
+    if args.cmd == "synth":
+        from coirl.datamodules.synth import synthesize
+
+        size = None
+        if args.image_size:
+            m = re.fullmatch(r"(\d+)x(\d+)", args.image_size)
+            if not m:
+                raise UserError(f"--image-size {args.image_size!r}: expected WxH, e.g. 400x224")
+            size = (int(m.group(1)), int(m.group(2)))
+        kw = {"overwrite": True} if args.overwrite else {}
+        out = synthesize(args.out, preset=args.preset, seed=args.seed, scenes=args.scenes, image_size=size,
+                         version=args.version, workers=args.workers, **kw)
+        print(f"synthetic world written to {out}")
+    elif args.cmd == "prepare":
+        from coirl.datamodules import prepare
+
+        out = prepare(args.dataroot, args.version, args.out, num_workers=args.workers)
+        print(f"cache written to {out}")
+    else:
+        from coirl.datamodules import build_longtail
+
+        tokens = build_longtail(args.pred, args.kind, args.out, actor=args.actor)
+        print(f"{len(tokens)} tokens written to {args.out}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("COIRL_DEBUG", "") not in ("", "0")
+    try:
+        if argv and argv[0] == "data":
+            _data_cli(argv[1:])
+        else:
+            _lightning_cli(expand_configs(argv))
+    except Exception as err:  # noqa: BLE001 - turned into one line below
+        if debug or not _is_user_error(err):
+            raise
+        msg = " ".join(str(err).split())
+        print(f"coirl: error: {msg}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def _is_user_error(err: BaseException) -> bool:
+    from jsonargparse import ArgumentError
+
+    try:
+        from coirl.datamodules.cache import DataError
+    except ImportError:  # pragma: no cover
+        DataError = ()  # type: ignore[assignment]
+    return isinstance(err, (UserError, ArgumentError, FileNotFoundError, DataError)) or type(err) is ValueError
+
+
+if __name__ == "__main__":
+    main()

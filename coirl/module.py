@@ -1,0 +1,510 @@
+"""CoIRLModule: wires perception, the IL and RL actors, the latent world model
+and the critic into one LightningModule (paper section 3; REFERENCE sections 1-2).
+
+The model parts are plain ``nn.Module``s (``coirl.model``); this module owns the
+losses, optimisers and schedules.  Callbacks touch it only through this small
+surface: ``actors`` (``ModuleDict`` with ``"il"`` and/or ``"rl"``),
+``critic``, ``reference_critic``, ``world_model``, ``il_name``/``rl_name`` and
+the ``outputs`` dict returned by :meth:`training_step` (``plans``, ``sigma``, ``diag``).
+
+Integration strategies (paper Table "IL-RL integration", option ``strategy``):
+
+==============  ============================================  =====================
+strategy        what is trained                               actors
+==============  ============================================  =====================
+decoupled       IL actor by L_IL, RL actor by L_RL (default)  il, rl
+loss_merging    one actor by L_IL + L_RL                      il
+interval        one actor, L_IL on even, L_RL on odd steps    il
+two_stage       one actor, L_IL before ``rl_start_step``,     il
+                L_RL (+ alpha L_wm) after
+pure_il         LAW: L_IL only                                il
+pure_rl         one actor by L_RL, world model by alpha L_wm  rl
+==============  ============================================  =====================
+
+Every step does ONE backward of the sum of the active losses, so plain DDP
+works without ``find_unused_parameters`` tricks (REFERENCE section 5).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from torch import Tensor, nn
+
+from coirl.baselines import constant_velocity, mean_per_command
+from coirl.metrics import PlanningMetrics, planning_errors
+from coirl.model import Actor, Critic, ImageEncoder, LatentWorldModel
+from coirl.rewards import RewardConfig, compute_rewards
+from coirl.rl import advantages as adv_fns
+from coirl.rl import losses as L
+from coirl.rl.sampling import naive_sample, step_aware_sample
+from coirl.schedule import warmup_cosine
+
+STRATEGIES = ("decoupled", "loss_merging", "interval", "two_stage", "pure_il", "pure_rl")
+RL_METHODS = ("adcgs", "pggs", "ppo_lite", "cql")
+SAMPLINGS = ("step_aware", "naive")
+NAN_POLICIES = ("raise", "skip")
+
+
+def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"model.{name}={value!r} is not one of {', '.join(allowed)}")
+
+
+class CoIRLModule(pl.LightningModule):
+    """CoIRL-AD (and LAW with ``strategy: pure_il``) as a LightningModule."""
+
+    def __init__(
+        self,
+        # perception (REFERENCE s.1)
+        backbone: str = "swin_t",
+        backbone_weights: str | None = None,
+        small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128),
+        embed_dims: int = 256,
+        num_heads: int = 8,
+        ffn_dims: int = 1024,
+        dropout: float = 0.1,
+        queries_per_view: int = 6,
+        depth_bins: int = 64,
+        depth_range: float = 61.2,
+        wm_layers: int = 2,
+        critic_layers: int = 2,
+        num_past_frames: int = 0,
+        # planning (REFERENCE s.2)
+        n_steps: int = 6,
+        n_modes: int = 3,
+        il_mask: str = "none",
+        rl_mask: str = "inverse",
+        sigma_min: float = 0.2,
+        sigma_max: float = 5.0,
+        # integration and RL (paper s.3.3-3.4, Appendix)
+        strategy: str = "decoupled",
+        rl_start_step: int = 0,
+        rl_method: str = "adcgs",
+        sampling: str = "step_aware",
+        group_size: int = 32,
+        alpha: float = 0.2,
+        gamma: float = 0.5,
+        beta: float = 0.005,
+        rl_weight: float = 1.0,
+        critic_weight: float = 1.0,
+        ppo_clip: float = 0.2,
+        ppo_epochs: int = 2,
+        cql_alpha: float = 1.0,
+        reward: dict[str, Any] | None = None,
+        # optimisation (REFERENCE s.1)
+        lr: float = 5e-5,
+        rl_lr: float | None = None,
+        weight_decay: float = 0.01,
+        backbone_lr_mult: float = 0.1,
+        warmup_steps: int = 500,
+        warmup_ratio: float = 1.0 / 3.0,
+        min_lr_ratio: float = 1e-3,
+        grad_clip: float | None = 35.0,
+        nan_policy: str = "raise",
+        # evaluation
+        deploy_actor: str = "il",
+        metric_protocol: str = "raster",
+        metric_averaging: str = "stp3",
+        test_output: str | None = None,
+        log_figures: bool = True,
+    ) -> None:
+        super().__init__()
+        _check_choice("strategy", strategy, STRATEGIES)
+        _check_choice("rl_method", rl_method, RL_METHODS)
+        _check_choice("sampling", sampling, SAMPLINGS)
+        _check_choice("nan_policy", nan_policy, NAN_POLICIES)
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        hp = self.hparams
+        try:
+            self.reward_cfg = RewardConfig(**(reward or {}))
+        except TypeError as err:
+            raise ValueError(f"model.reward: {err}") from None
+
+        # Who plays which role (see the module docstring's table).
+        self.il_name: str | None = None if strategy == "pure_rl" else "il"
+        if strategy == "decoupled":
+            self.rl_name: str | None = "rl"
+        elif strategy in ("loss_merging", "interval", "two_stage"):
+            self.rl_name = "il"
+        elif strategy == "pure_rl":
+            self.rl_name = "rl"
+        else:
+            self.rl_name = None
+        names = sorted({n for n in (self.il_name, self.rl_name) if n is not None})
+        if deploy_actor not in names:
+            raise ValueError(f"model.deploy_actor={deploy_actor!r}: strategy {strategy!r} has actors {names}")
+
+        self.encoder = ImageEncoder(
+            backbone=backbone, embed_dims=embed_dims, weights=backbone_weights, small_cnn_channels=tuple(small_cnn_channels)
+        )
+        latent = dict(
+            embed_dims=embed_dims,
+            queries_per_view=queries_per_view,
+            num_heads=num_heads,
+            ffn_dims=ffn_dims,
+            dropout=dropout,
+            depth_bins=depth_bins,
+            depth_range=depth_range,
+        )
+        masks = {"il": il_mask, "rl": rl_mask}
+        self.actors = nn.ModuleDict(
+            {
+                n: Actor(
+                    embed_dims=embed_dims,
+                    n_steps=n_steps,
+                    n_modes=n_modes,
+                    mask=masks[n],
+                    num_heads=num_heads,
+                    ffn_dims=ffn_dims,
+                    dropout=dropout,
+                    sigma_min=sigma_min,
+                    sigma_max=sigma_max,
+                    latent=latent,
+                )
+                for n in names
+            }
+        )
+        self.temporal = nn.Linear(embed_dims * (num_past_frames + 1), embed_dims) if num_past_frames > 0 else None
+        self.world_model = LatentWorldModel(
+            embed_dims=embed_dims, n_steps=n_steps, num_layers=wm_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout
+        )
+        if self.rl_name is not None:
+            self.critic = Critic(embed_dims=embed_dims, num_layers=critic_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout)
+            self.reference_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        else:
+            self.critic = None
+            self.reference_critic = None
+
+        self.register_buffer("mean_traj_table", torch.zeros(3, n_steps, 2), persistent=True)
+        self.metrics = nn.ModuleDict()
+        for stage in ("val", "test"):
+            for name in [*names, "const_vel", "mean_cmd"]:
+                self.metrics[f"{stage}_{name}"] = PlanningMetrics(
+                    protocol=metric_protocol, averaging=metric_averaging, prefix=f"{stage}/{name}/"
+                )
+        self.skipped_steps = 0
+        self._figure_sample: dict[str, Any] | None = None
+        self._test_records: dict[str, dict[str, Any]] = {}
+
+    # ------------------------------------------------------------------ model
+    def perceive(self, actor: str, img: Tensor, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None) -> dict:
+        """Run the shared encoder and one actor on one frame.
+
+        img ``[B, V, 3, H, W]``, lidar2img ``[B, V, 4, 4]``, cmd ``[B, 3]`` ->
+        dict(tokens ``[B, N_t, D]``, mu ``[B, n, 2]``, sigma ``[B, n]``, ...).
+        With ``num_past_frames = P`` the tokens of frames T-1..T-P (``img_past``
+        ``[B, P, V, 3, H, W]``) are fused into the current tokens (temporal variant).
+        """
+        h_w = tuple(img.shape[-2:])
+        feats, hw = self.encoder(img)
+        tokens = self.actors[actor].encode(feats, hw, lidar2img, h_w)
+        if self.temporal is not None:
+            if img_past is None:
+                raise ValueError("model.num_past_frames > 0 needs batches with 'img_past' (data.num_past_frames)")
+            past = [self.actors[actor].encode(self.encoder(img_past[:, p])[0], hw, lidar2img, h_w) for p in range(img_past.shape[1])]
+            tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
+        out = self.actors[actor].plan(tokens, cmd)
+        out["tokens"] = tokens
+        return out
+
+    def forward(self, batch: dict) -> Tensor:
+        """The deployed planner: one actor only. Returns displacements ``[B, n, 2]``."""
+        a = self.hparams.deploy_actor
+        return self.perceive(a, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))["mu"]
+
+    # ----------------------------------------------------------------- losses
+    def il_losses(self, batch: dict, cur: dict, name: str) -> dict[str, Tensor]:
+        """L_IL = L_imi + alpha L_wm (paper s.3.1) for actor ``name``; ``cur`` is its output on frame T."""
+        hp = self.hparams
+        out = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"])}
+        out["wm"] = self.wm_loss(batch, cur, name)
+        return out
+
+    def wm_loss(self, batch: dict, cur: dict, name: str) -> Tensor:
+        """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW)."""
+        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"])
+        pred = self.world_model(prev["tokens"], prev["mu"])
+        return L.world_model_mse(pred, cur["tokens"].detach())
+
+    def rl_losses(self, batch: dict, cur: dict) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """L_RL = L_act + L_cri + beta L_bc (paper s.3.3) for the RL actor's output ``cur``.
+
+        Returns (losses, diagnostics). Group sampling gives ``K`` groups of
+        ``G`` trajectories: K = n (step-aware) or 1 (naive).
+        """
+        hp = self.hparams
+        mu, sigma = cur["mu"], cur["sigma"]
+        B, n, _ = mu.shape
+        sample = step_aware_sample if hp.sampling == "step_aware" else naive_sample
+        s = sample(mu, sigma, hp.group_size)
+        actions, logp = s["actions"], s["logp"]  # [B, K, G, n, 2], [B, K, G]
+        K, G = actions.shape[1], actions.shape[2]
+        terms = compute_rewards(actions.reshape(B, K * G, n, 2), batch, self.reward_cfg)
+        rewards = terms["reward"].reshape(B, K, G, n)
+        returns = rewards.sum(-1)  # [B, K, G]
+        state = cur["tokens"].detach()
+        diag: dict[str, Tensor] = {
+            "reward_mean": returns.mean(),
+            "reward_group_spread": returns.std(-1, unbiased=False).mean(),
+            **{f"reward_{k}": v.mean() for k, v in terms.items() if k != "reward"},
+            **{f"sigma_step{i + 1}": sigma[:, i].mean() for i in range(n)},
+        }
+        losses: dict[str, Tensor] = {"bc": L.bc_nll(mu, sigma, batch["ego_fut_trajs"], batch["ego_fut_masks"])}
+        method = hp.rl_method
+        if method in ("adcgs", "ppo_lite"):
+            v_s = self.critic(state)  # [B]
+            with torch.no_grad():
+                s_next = self.world_model(state.unsqueeze(1).unsqueeze(1).expand(B, K, G, *state.shape[1:]), actions)
+                v_next = self.reference_critic(s_next)  # [B, K, G]
+            a = adv_fns.adcgs(returns, v_s.detach(), v_next, hp.gamma)
+            losses["cri"] = hp.critic_weight * L.critic_loss(v_s, a["target"])
+            diag.update(v_s=v_s.mean(), v_ref_next=v_next.mean())
+            advantage = a["advantage"]
+        else:
+            advantage = adv_fns.pggs(returns)["advantage"]
+        if method == "ppo_lite":
+            losses["act"] = L.ppo_lite_loss(logp, logp.detach(), advantage, clip=hp.ppo_clip)
+        elif method == "cql":
+            # Pure offline RL: a Q critic on (s, tau); dataset transitions are the expert's.
+            losses["act"] = L.actor_loss(logp, advantage)
+            q_s = self.critic(state)
+            expert_ret = compute_rewards(batch["ego_fut_trajs"][:, None], batch, self.reward_cfg)["reward"].sum(-1)[:, 0]
+            losses["cri"] = hp.critic_weight * (
+                (q_s - expert_ret.detach()).pow(2).mean() + L.cql_penalty(q_s, returns.flatten(1).detach(), hp.cql_alpha)
+            )
+            diag.update(v_s=q_s.mean())
+        else:
+            losses["act"] = L.actor_loss(logp, advantage)
+        diag["advantage_abs"] = advantage.abs().mean()
+        return losses, diag
+
+    def active_losses(self, step: int) -> tuple[bool, bool]:
+        """(IL active, RL active) at iteration ``step`` for the strategy."""
+        st = self.hparams.strategy
+        if st == "pure_il":
+            return True, False
+        if st == "pure_rl":
+            return False, True
+        if st == "interval":
+            return step % 2 == 0, step % 2 == 1
+        if st == "two_stage":
+            return step < self.hparams.rl_start_step, step >= self.hparams.rl_start_step
+        return True, step >= self.hparams.rl_start_step
+
+    # --------------------------------------------------------------- training
+    def training_step(self, batch: dict, batch_idx: int) -> dict:
+        hp = self.hparams
+        step = self.global_step
+        il_on, rl_on = self.active_losses(step)
+        outs: dict[str, dict] = {}
+        for name in self.actors:
+            outs[name] = self.perceive(name, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))
+        parts: dict[str, Tensor] = {}
+        diag: dict[str, Tensor] = {}
+        if il_on and self.il_name is not None:
+            il = self.il_losses(batch, outs[self.il_name], self.il_name)
+            parts["imi"] = il["imi"]
+            parts["wm"] = hp.alpha * il["wm"]
+        elif self.il_name is None or hp.strategy == "two_stage":
+            # the world model must keep learning for imagination (pure RL, RL stage)
+            wm_owner = self.il_name or self.rl_name
+            parts["wm"] = hp.alpha * self.wm_loss(batch, outs[wm_owner], wm_owner)
+        if rl_on and self.rl_name is not None:
+            rl, diag = self.rl_losses(batch, outs[self.rl_name])
+            parts["act"] = hp.rl_weight * rl["act"]
+            parts["cri"] = rl.get("cri", torch.zeros((), device=self.device))
+            parts["bc"] = hp.rl_weight * hp.beta * rl["bc"]
+        total = sum(parts.values())
+
+        finite = torch.isfinite(total.detach())
+        bad = self.trainer.strategy.reduce_boolean_decision(not bool(finite), all=False)
+        optimizers = self.optimizers()
+        optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        if bad:
+            if hp.nan_policy == "raise":
+                vals = ", ".join(f"{k}={v.item():.4g}" for k, v in parts.items())
+                raise FloatingPointError(f"non-finite training loss at step {step}: {vals} (set model.nan_policy=skip to skip such steps)")
+            self.skipped_steps += 1
+        else:
+            self.manual_backward(total)
+            for opt in optimizers:
+                if hp.grad_clip:
+                    self.clip_gradients(opt, gradient_clip_val=hp.grad_clip, gradient_clip_algorithm="norm")
+            # The first optimiser goes through Lightning (it counts global_step); the
+            # others step their torch optimiser directly, so that global_step counts
+            # training iterations, not optimiser steps (REFERENCE s.5).
+            optimizers[0].step()
+            for opt in optimizers[1:]:
+                opt.optimizer.step()
+        if bad:
+            optimizers[0].step()  # all grads are None: a no-op that still advances global_step
+        schedulers = self.lr_schedulers()
+        schedulers = schedulers if isinstance(schedulers, list) else [schedulers] if schedulers is not None else []
+        for sch in schedulers:
+            sch.step()
+
+        bs = batch["img"].shape[0]
+        self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs)
+        for k, v in parts.items():
+            self.log(f"train/loss_{k}", v.detach(), batch_size=bs)
+        for k, v in diag.items():
+            self.log(f"train/rl/{k}", v.detach(), batch_size=bs)
+        self.log("train/skipped_nonfinite", float(self.skipped_steps), batch_size=bs)
+        for i, opt in enumerate(optimizers):
+            self.log(f"lr/opt{i}", opt.param_groups[-1]["lr"], batch_size=bs)
+
+        return {
+            "loss": total.detach(),
+            "plans": {n: o["mu"].detach() for n, o in outs.items()},
+            "sigma": {n: o["sigma"].detach() for n, o in outs.items()},
+            "diag": {k: v.detach() for k, v in diag.items()},
+        }
+
+    # ------------------------------------------------------------ evaluation
+    def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> dict[str, Tensor]:
+        plans: dict[str, Tensor] = {}
+        for name in self.actors:
+            plans[name] = self.perceive(name, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))["mu"]
+        plans["const_vel"] = constant_velocity(batch["ego_his_trajs"], self.hparams.n_steps)
+        plans["mean_cmd"] = mean_per_command(batch["ego_fut_cmd"], self.mean_traj_table)
+        for name, p in plans.items():
+            self.metrics[f"{stage}_{name}"].update(p, batch)
+        return plans
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        plans = self._eval_step("val", batch, batch_idx)
+        if batch_idx == 0 and self.hparams.log_figures:
+            self._figure_sample = {"batch": {k: (v[:1].cpu() if torch.is_tensor(v) else v[:1]) for k, v in batch.items()},
+                                   "plans": {k: v[:1].cpu() for k, v in plans.items()}}
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        plans = self._eval_step("test", batch, batch_idx)
+        for name, p in plans.items():
+            err = planning_errors(p, batch, protocol=self.hparams.metric_protocol)
+            rec = self._test_records.setdefault(name, {})
+            pos = p.cumsum(1).cpu()
+            for i, tok in enumerate(batch["token"]):
+                rec[tok] = {
+                    "plan": pos[i].tolist(),
+                    "l2": err["l2"][i].cpu().tolist(),
+                    "col": [int(c) for c in err["col"][i].cpu().tolist()],
+                    "fut_valid": bool(batch["fut_valid_flag"][i]),
+                }
+
+    def _log_metrics(self, stage: str) -> dict[str, dict[str, float]]:
+        table: dict[str, dict[str, float]] = {}
+        for key, metric in self.metrics.items():
+            if not key.startswith(stage + "_"):
+                continue
+            name = key[len(stage) + 1 :]
+            values = metric.compute()
+            count = values.pop("count", None)
+            self.log_dict({k: v for k, v in values.items()}, sync_dist=False)
+            table[name] = {k.rsplit("/", 1)[-1]: float(v) for k, v in values.items()}
+            if count is not None:
+                table[name]["count"] = float(count)
+            metric.reset()
+        return table
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+        if self._figure_sample is not None and self.logger is not None and hasattr(self.logger.experiment, "add_figure"):
+            from coirl.viz import bev_figure
+
+            fig = bev_figure(self._figure_sample["batch"], self._figure_sample["plans"], index=0)
+            self.logger.experiment.add_figure("val/bev", fig, global_step=self.global_step)
+        self._figure_sample = None
+
+    def on_test_epoch_start(self) -> None:
+        self._test_records = {}
+
+    def on_test_epoch_end(self) -> None:
+        from coirl.report import format_table, write_test_json
+
+        table = self._log_metrics("test")
+        records = self._test_records
+        if self.trainer.world_size > 1 and torch.distributed.is_initialized():
+            gathered: list = [None] * self.trainer.world_size
+            torch.distributed.all_gather_object(gathered, records)
+            records = {}
+            for part in gathered:
+                for name, rec in part.items():
+                    records.setdefault(name, {}).update(rec)
+        if self.trainer.is_global_zero:
+            print(format_table(table, deploy=self.hparams.deploy_actor))
+            path = self.hparams.test_output
+            if path is None:
+                root = self.trainer.log_dir or self.trainer.default_root_dir
+                path = os.path.join(root, "test_results.json")
+            write_test_json(path, table, records, model=self.hparams.strategy, hparams=dict(self.hparams))
+            print(f"test results written to {path}")
+        self.test_table = table
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        mu = self(batch)
+        return {"token": batch["token"], "plan": mu.cumsum(1)}
+
+    # -------------------------------------------------------------- set-up
+    def on_fit_start(self) -> None:
+        self._load_mean_table()
+
+    def on_validation_start(self) -> None:
+        self._load_mean_table()
+
+    def on_test_start(self) -> None:
+        self._load_mean_table()
+
+    def _load_mean_table(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and hasattr(dm, "mean_trajectory_per_command") and not bool(self.mean_traj_table.any()):
+            self.mean_traj_table.copy_(dm.mean_trajectory_per_command().to(self.mean_traj_table))
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        backbone = list(self.encoder.backbone_parameters())
+        bb_ids = {id(p) for p in backbone}
+        encoder_rest = [p for p in self.encoder.parameters() if id(p) not in bb_ids]
+        il_side: list[nn.Parameter] = [*encoder_rest, *self.world_model.parameters()]
+        if self.temporal is not None:
+            il_side += list(self.temporal.parameters())
+        rl_side: list[nn.Parameter] = []
+        if self.il_name is not None:
+            il_side += list(self.actors[self.il_name].parameters())
+        if self.rl_name is not None and self.rl_name != self.il_name:
+            rl_side += list(self.actors[self.rl_name].parameters())
+        if self.critic is not None:
+            rl_side += list(self.critic.parameters())
+        rl_lr = hp.rl_lr if hp.rl_lr is not None else hp.lr
+        groups = [{"params": backbone, "lr": hp.lr * hp.backbone_lr_mult}, {"params": il_side, "lr": hp.lr}]
+        opts = [torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay)]
+        if rl_side:
+            opts.append(torch.optim.AdamW(rl_side, lr=rl_lr, weight_decay=hp.weight_decay))
+        total = self._total_steps()
+        fn = lambda step: warmup_cosine(step, total, hp.warmup_steps, hp.warmup_ratio, hp.min_lr_ratio)  # noqa: E731
+        scheds = [{"scheduler": torch.optim.lr_scheduler.LambdaLR(o, fn), "interval": "step"} for o in opts]
+        return opts, scheds
+
+    def _total_steps(self) -> int:
+        try:
+            total = self.trainer.estimated_stepping_batches
+        except Exception:  # noqa: BLE001 - no trainer attached (unit use)
+            total = float("inf")
+        if not math.isfinite(total):
+            return max(1, self.hparams.warmup_steps * 2)
+        return int(total)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["coirl_skipped_steps"] = self.skipped_steps
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.skipped_steps = int(checkpoint.get("coirl_skipped_steps", 0))

@@ -1,0 +1,47 @@
+# base: pieces/trainer.yaml
+# base: pieces/model_paper.yaml
+# base: pieces/data_paper.yaml
+# CoIRL-AD (paper Table of hyperparameters; REFERENCE s.2): decoupled IL and RL actors,
+# backward planning for the RL actor, step-aware group sampling (G = 32), dreaming critic
+# (gamma = 0.5, EMA 0.9), beta = 0.005, competition every k = 100 iterations.
+model:
+  strategy: decoupled
+  il_mask: none
+  rl_mask: inverse
+  rl_method: adcgs
+  sampling: step_aware
+  group_size: 32
+  sigma_min: 0.2
+  sigma_max: 5.0
+  gamma: 0.5
+  beta: 0.005
+  rl_weight: 1.0
+  critic_weight: 1.0
+  reward:
+    imitation: true
+    imitation_on: position
+    collision: true
+    collision_box: oriented
+    map: true
+    range_box: false
+trainer:
+  max_epochs: 24
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: coirl
+  callbacks+:
+    - class_path: coirl.callbacks.EMACritic
+      init_args:
+        decay: 0.9
+    - class_path: coirl.callbacks.Competition
+      init_args:
+        every_n_steps: 100
+        min_gap: 1.0
+        max_gap: 10.0
+        p: 0.5
+        score: reward
+    - class_path: coirl.callbacks.CompetitionDiagnostics
+      init_args:
+        every_n_steps: 10

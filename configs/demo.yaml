@@ -1,0 +1,42 @@
+# base: coirl.yaml
+# The CPU demo: full CoIRL-AD (both actors, world model, dreaming critic, competition)
+# at a small size on the synthetic demo world; trains and tests in minutes on 2 cores.
+model:
+  backbone: small_cnn
+  small_cnn_channels: [16, 32, 64, 96]
+  embed_dims: 64
+  num_heads: 4
+  ffn_dims: 128
+  dropout: 0.0
+  queries_per_view: 4
+  depth_bins: 8
+  lr: 1.0e-03
+  backbone_lr_mult: 1.0
+  warmup_steps: 50
+  group_size: 32
+data:
+  dataroot: data/synth-demo
+  version: v1.0-synth
+  synthesize: true
+  synth_preset: demo
+  image_size: [192, 112]
+  augment: false
+  batch_size: 8
+  num_workers: 2
+trainer:
+  max_epochs: -1
+  max_steps: 600
+  val_check_interval: 200
+  check_val_every_n_epoch: null
+  log_every_n_steps: 10
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: demo
+  callbacks+:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        every_n_train_steps: 200
+test_after_fit: true

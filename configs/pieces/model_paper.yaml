@@ -1,0 +1,20 @@
+# The paper's model sizes (REFERENCE s.1): Swin-T last stage, D = 256, 6x6 latent tokens,
+# 64 depth bins, AdamW lr 5e-5 (backbone x0.1), 500 warm-up iterations, clip 35.
+model:
+  backbone: swin_t
+  backbone_weights: null
+  embed_dims: 256
+  num_heads: 8
+  ffn_dims: 1024
+  dropout: 0.1
+  queries_per_view: 6
+  depth_bins: 64
+  depth_range: 61.2
+  lr: 5.0e-05
+  weight_decay: 0.01
+  backbone_lr_mult: 0.1
+  warmup_steps: 500
+  warmup_ratio: 0.3333333333333333
+  min_lr_ratio: 0.001
+  grad_clip: 35.0
+  alpha: 0.2
