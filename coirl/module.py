@@ -300,9 +300,9 @@ class CoIRLModule(pl.LightningModule):
         return True, step >= self.hparams.rl_start_step
 
     # --------------------------------------------------------------- training
-    def training_step(self, batch: dict, batch_idx: int) -> dict:
+    def compute_losses(self, batch: dict, step: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, dict]]:
+        """The active, weighted losses of iteration ``step``: (parts, diagnostics, actor outputs)."""
         hp = self.hparams
-        step = self.global_step
         il_on, rl_on = self.active_losses(step)
         outs: dict[str, dict] = {}
         for name in self.actors:
@@ -322,6 +322,12 @@ class CoIRLModule(pl.LightningModule):
             parts["act"] = hp.rl_weight * rl["act"]
             parts["cri"] = rl.get("cri", torch.zeros((), device=self.device))
             parts["bc"] = hp.rl_weight * hp.beta * rl["bc"]
+        return parts, diag, outs
+
+    def training_step(self, batch: dict, batch_idx: int) -> dict:
+        hp = self.hparams
+        step = self.global_step
+        parts, diag, outs = self.compute_losses(batch, step)
         total = sum(parts.values())
 
         finite = torch.isfinite(total.detach())
@@ -455,6 +461,11 @@ class CoIRLModule(pl.LightningModule):
         return {"token": batch["token"], "plan": mu.cumsum(1)}
 
     # -------------------------------------------------------------- set-up
+    def setup(self, stage: str) -> None:
+        # AdamW's second moments of small gradients become subnormal floats, which
+        # make CPU arithmetic ~20x slower (measured: a demo step 4.3 s -> 0.23 s).
+        torch.set_flush_denormal(True)
+
     def on_fit_start(self) -> None:
         self._load_mean_table()
 

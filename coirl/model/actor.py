@@ -1,0 +1,140 @@
+"""Actor: latent extractor, waypoint decoder, backward-planning attention, planning and stochastic heads.
+
+Paper section 3.1 (actor modeling): ``s_w = CrossAttn(Q_w, s, s)``, ``tau_a = PlanningHead(s_w)``.
+Section 3.2 (backward planning): one self-attention over the n waypoint features with an
+inverse causal mask, so ``pi_i`` depends on ``s_{w, j >= i}``; forward AR (``j <= i``) is the
+ablation. As in the authors' release the attention output replaces the features (no residual).
+With mask ``"none"`` (LAW) the attention is skipped entirely: its parameters still exist so that
+the mask can be switched at run time (``set_mask``), but receive no gradient while it is off.
+Section 3.3: the stochastic head gives one sigma per step, ``softplus(x).clamp(sigma_min, sigma_max)``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from coirl.model.perception import LatentExtractor, transformer_decoder
+
+MASKS: tuple[str, ...] = ("none", "ar", "inverse")
+
+
+def waypoint_mask(kind: str, n: int) -> Tensor | None:
+    """Boolean attention mask over n waypoints (True = blocked), or None for ``"none"``.
+
+    ``"inverse"``: step i sees steps j >= i (``tril(diagonal=-1)``);
+    ``"ar"``: step i sees steps j <= i (``triu(diagonal=1)``).
+    """
+    if kind == "none":
+        return None
+    if kind == "inverse":
+        return torch.tril(torch.ones(n, n), diagonal=-1).bool()
+    if kind == "ar":
+        return torch.triu(torch.ones(n, n), diagonal=1).bool()
+    raise ValueError(f"waypoint mask {kind!r} unknown; allowed: {', '.join(MASKS)}")
+
+
+def mlp(dims: list[int]) -> nn.Sequential:
+    """Linear layers ``dims[0] -> ... -> dims[-1]`` with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """One planner (IL or RL actor) on top of the shared image features.
+
+    ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw, cmd [B, n_modes])`` returns
+    ``dict(mu [B, n, 2], sigma [B, n], modes [B, n_modes, n, 2], wp [B, n, D], tokens [B, N_t, D])``;
+    ``mu`` are the per-step displacements of the commanded mode.
+    """
+
+    def __init__(
+        self,
+        embed_dims: int = 256,
+        n_steps: int = 6,
+        n_modes: int = 3,
+        mask: str = "none",
+        num_heads: int = 8,
+        ffn_dims: int = 1024,
+        dropout: float = 0.1,
+        sigma_min: float = 0.2,
+        sigma_max: float = 5.0,
+        latent: dict | None = None,
+    ) -> None:
+        super().__init__()
+        if not 0 < sigma_min <= sigma_max:
+            raise ValueError(f"Actor: need 0 < sigma_min <= sigma_max, got {sigma_min}, {sigma_max}")
+        self.n_steps = n_steps
+        self.n_modes = n_modes
+        self.sigma_min = sigma_min
+        self.sigma_max = sigma_max
+        latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout)
+        latent_kwargs.update(latent or {})
+        if latent_kwargs["embed_dims"] != embed_dims:
+            raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
+        self.latent = LatentExtractor(**latent_kwargs)
+        self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims) * 0.02)
+        self.waypoint_decoder = transformer_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
+        self.waypoint_attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
+        self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
+        self.stochastic_head = mlp([embed_dims, embed_dims, 1])
+        self.mask = "none"
+        self.set_mask(mask)
+
+    def set_mask(self, kind: str) -> None:
+        """Switch the waypoint mask (``"none"``, ``"ar"`` or ``"inverse"``)."""
+        m = waypoint_mask(kind, self.n_steps)
+        self.mask = kind
+        if "attn_mask" in self._buffers:
+            self._buffers["attn_mask"] = None if m is None else m.to(self.waypoint_queries.device)
+        else:
+            self.register_buffer("attn_mask", m, persistent=False)
+
+    def encode(self, feats: Tensor, hw: tuple[int, int], lidar2img: Tensor, img_hw: tuple[int, int]) -> Tensor:
+        """Latent state ``tokens [B, N_t, D]``."""
+        return self.latent(feats, hw, lidar2img, img_hw)
+
+    def waypoints(self, tokens: Tensor) -> Tensor:
+        """Waypoint features ``s_w = CrossAttn(Q_w, s, s)``: ``tokens [B, N_t, D] -> [B, n, D]``."""
+        q = self.waypoint_queries.unsqueeze(0).expand(tokens.shape[0], -1, -1)
+        return self.waypoint_decoder(q, tokens)
+
+    def refine(self, wp: Tensor) -> Tensor:
+        """Backward-planning / AR self-attention over ``wp [B, n, D]`` (output replaces it); identity for ``"none"``."""
+        if self.attn_mask is None:
+            return wp
+        mask = self.attn_mask.to(wp.device)
+        out, _ = self.waypoint_attn(wp, wp, wp, attn_mask=mask, need_weights=False)
+        return out
+
+    def heads(self, wp: Tensor, cmd: Tensor) -> dict[str, Tensor]:
+        """Planning and stochastic heads on refined features ``wp [B, n, D]``; ``cmd [B, n_modes]`` one-hot."""
+        b, n, _ = wp.shape
+        if cmd.dim() != 2 or cmd.shape != (b, self.n_modes):
+            raise ValueError(f"Actor: cmd must be one-hot [B={b}, {self.n_modes}], got {tuple(cmd.shape)}")
+        modes = self.planning_head(wp).reshape(b, n, self.n_modes, 2).permute(0, 2, 1, 3)  # [B, M, n, 2]
+        idx = cmd.argmax(dim=-1)
+        mu = modes[torch.arange(b, device=wp.device), idx]  # [B, n, 2]
+        sigma = F.softplus(self.stochastic_head(wp).squeeze(-1)).clamp(self.sigma_min, self.sigma_max)
+        return {"mu": mu, "sigma": sigma, "modes": modes, "wp": wp}
+
+    def plan_from_waypoints(self, wp: Tensor, cmd: Tensor) -> dict[str, Tensor]:
+        """``refine`` then ``heads``: the part of ``plan`` after the waypoint decoder."""
+        return self.heads(self.refine(wp), cmd)
+
+    def plan(self, tokens: Tensor, cmd: Tensor) -> dict[str, Tensor]:
+        """``tokens [B, N_t, D], cmd [B, n_modes] -> dict(mu, sigma, modes, wp)``."""
+        return self.plan_from_waypoints(self.waypoints(tokens), cmd)
+
+    def forward(
+        self, feats: Tensor, hw: tuple[int, int], lidar2img: Tensor, img_hw: tuple[int, int], cmd: Tensor
+    ) -> dict[str, Tensor]:
+        tokens = self.encode(feats, hw, lidar2img, img_hw)
+        out = self.plan(tokens, cmd)
+        out["tokens"] = tokens
+        return out

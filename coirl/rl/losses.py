@@ -1,0 +1,82 @@
+"""Losses of the IL and RL actors, the world model and the critic (paper sections 3.1, 3.3, Appendix).
+
+Every ``weight`` is an optional per-sample weight ``[B]`` (e.g. ``fut_valid_flag`` or
+``has_prev``); a weighted loss is ``sum_b w_b * loss_b / sum_b w_b`` (0 when all weights are 0).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from coirl.rl.sampling import gaussian_log_prob
+
+
+def _weighted_mean(per_elem: Tensor, weight: Tensor | None) -> Tensor:
+    """Mean of ``per_elem [B, ...]``, optionally weighted per sample by ``weight [B]``."""
+    if weight is None:
+        return per_elem.mean()
+    if weight.shape != per_elem.shape[:1]:
+        raise ValueError(f"losses: weight must be [B={per_elem.shape[0]}], got {tuple(weight.shape)}")
+    w = weight.to(per_elem.dtype).reshape(-1, *([1] * (per_elem.dim() - 1))).expand_as(per_elem)
+    return (w * per_elem).sum() / w.sum().clamp_min(1e-12)
+
+
+def actor_loss(logp: Tensor, advantage: Tensor, weight: Tensor | None = None) -> Tensor:
+    """Group policy-gradient loss ``-mean(A.detach() * logp)`` over ``[B, K, G]`` (Algorithm 1, /n and /G)."""
+    if logp.shape != advantage.shape:
+        raise ValueError(f"actor_loss: logp {tuple(logp.shape)} and advantage {tuple(advantage.shape)} differ")
+    return -_weighted_mean(advantage.detach() * logp, weight)
+
+
+def critic_loss(v_s: Tensor, target: Tensor, weight: Tensor | None = None) -> Tensor:
+    """Dreaming-critic loss ``mean_{K,G} (V(s) - target.detach())^2``; ``v_s [B]``, ``target [B, K, G]``."""
+    if v_s.shape != target.shape[:1]:
+        raise ValueError(f"critic_loss: v_s must be [B={target.shape[0]}], got {tuple(v_s.shape)}")
+    err = (v_s.reshape(-1, *([1] * (target.dim() - 1))) - target.detach()) ** 2
+    return _weighted_mean(err, weight)
+
+
+def bc_nll(mu: Tensor, sigma: Tensor, expert: Tensor, mask: Tensor) -> Tensor:
+    """BC regulariser ``L_bc = -sum_i log pi_i(a_i^e)``, masked, summed over steps, mean over batch.
+
+    ``mu, expert [B, n, 2]``, ``sigma, mask [B, n]`` -> scalar.
+    """
+    nll = -gaussian_log_prob(expert, mu, sigma)  # [B, n]
+    return (nll * mask.to(nll.dtype)).sum(-1).mean()
+
+
+def imitation_l1(pred: Tensor, expert: Tensor, mask: Tensor) -> Tensor:
+    """LAW's imitation loss ``L_imi``: masked L1 averaged over the valid (step, coordinate) entries.
+
+    ``pred, expert [B, n, 2]``, ``mask [B, n]`` -> scalar (0 when no step is valid).
+    """
+    m = mask.to(pred.dtype)[..., None].expand_as(pred)
+    return ((pred - expert).abs() * m).sum() / m.sum().clamp_min(1.0)
+
+
+def world_model_mse(pred: Tensor, target: Tensor, weight: Tensor | None = None) -> Tensor:
+    """``L_wm = MSE(s'_hat, s'.detach())``; ``pred, target [B, N, D]``, ``weight [B]`` optional."""
+    if pred.shape != target.shape:
+        raise ValueError(f"world_model_mse: pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
+    return _weighted_mean((pred - target.detach()) ** 2, weight)
+
+
+def ppo_lite_loss(
+    logp_new: Tensor, logp_old: Tensor, advantage: Tensor, clip: float = 0.2, weight: Tensor | None = None
+) -> Tensor:
+    """Clipped-ratio surrogate (PPO) on ``[B, K, G]``: ``-mean(min(r A, clip(r, 1-c, 1+c) A))``, ``r = exp(logp_new - logp_old)``.
+
+    On-policy inside the world model (Appendix "other RL methods"): ``logp_old`` and ``advantage`` are detached.
+    """
+    ratio = torch.exp(logp_new - logp_old.detach())
+    adv = advantage.detach()
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1.0 - clip, 1.0 + clip) * adv)
+    return -_weighted_mean(surrogate, weight)
+
+
+def cql_penalty(q_data: Tensor, q_sampled: Tensor, alpha: float = 1.0) -> Tensor:
+    """Conservative Q penalty ``alpha * mean_b(logsumexp_m q_sampled[b, m] - q_data[b])``; ``q_data [B]``, ``q_sampled [B, M]``."""
+    if q_sampled.dim() != 2 or q_data.shape != q_sampled.shape[:1]:
+        raise ValueError(f"cql_penalty: need q_data [B], q_sampled [B, M]; got {tuple(q_data.shape)}, {tuple(q_sampled.shape)}")
+    return alpha * (torch.logsumexp(q_sampled, dim=-1) - q_data).mean()

@@ -1,0 +1,135 @@
+"""Competition, EMA critic and causal-mask callbacks on scripted inputs (exact weights)."""
+
+from __future__ import annotations
+
+import copy
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import nn
+
+from coirl.callbacks import CausalMask, Competition, EMACritic
+from coirl.callbacks.competition import RELEASE_MODULES, decide, exchanged_tensors
+from coirl.callbacks.ema_critic import ema_update
+from coirl.model import Actor, Critic
+
+SMALL = dict(embed_dims=16, num_heads=2, ffn_dims=32, dropout=0.0, latent=dict(embed_dims=16, num_heads=2, ffn_dims=32,
+             dropout=0.0, queries_per_view=1, depth_bins=4), mask="inverse")
+
+
+class FakeModule(nn.Module):
+    """The callbacks' surface of CoIRLModule: actors, critic, reference_critic, log_dict."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.actors = nn.ModuleDict({"il": Actor(**SMALL), "rl": Actor(**SMALL)})
+        self.critic = Critic(embed_dims=16, num_heads=2, ffn_dims=32, dropout=0.0)
+        self.reference_critic = copy.deepcopy(self.critic)
+        self.hparams = {"strategy": "decoupled"}
+        self.logged: dict = {}
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device("cpu")
+
+    def log_dict(self, d, **kw) -> None:
+        self.logged.update(d)
+
+
+def _snapshot(actor: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in actor.state_dict().items()}
+
+
+def _exchanged_keys(actor: nn.Module) -> set[str]:
+    ids = {id(t) for name in RELEASE_MODULES for t in exchanged_tensors(actor, name)}
+    return {k for k, v in actor.state_dict(keep_vars=True).items() if id(v) in ids}
+
+
+@pytest.mark.parametrize(
+    "s_il, s_rl, action, winner",
+    [(5.0, 5.5, "keep", None), (8.0, 3.0, "merge", "il"), (3.0, 8.0, "merge", "rl"), (0.0, 20.0, "replace", "rl"),
+     (12.0, 1.0, "replace", "il")],
+)
+def test_competition_branches_exact_weights(s_il, s_rl, action, winner):
+    m = FakeModule()
+    comp = Competition(every_n_steps=1, min_gap=1.0, max_gap=10.0, p=0.5)
+    comp.setup(None, m, "fit")
+    before = {n: _snapshot(a) for n, a in m.actors.items()}
+    comp.acc = {"il": s_il, "rl": s_rl}
+    got = comp.compare(None, m)
+    assert got == (action, winner)
+    exch = _exchanged_keys(m.actors["il"])
+    assert any("stochastic_head" in k for k in before["il"]) and not any("stochastic_head" in k for k in exch)
+    assert not any("waypoint_attn" in k for k in exch)
+    for name, actor in m.actors.items():
+        after = actor.state_dict()
+        for k, v in after.items():
+            if winner is None or name == winner or k not in exch:
+                assert torch.equal(v, before[name][k]), (name, k)
+            elif action == "merge":
+                expect = before[name][k] * 0.5 + before[winner][k] * 0.5
+                assert torch.allclose(v, expect, atol=0, rtol=1e-6), k
+            else:
+                assert torch.equal(v, before[winner][k]), k
+    assert comp.wins == {"il": int(winner == "il"), "rl": int(winner == "rl")}
+    assert comp.acc == {"il": 0.0, "rl": 0.0}
+    last = comp.history[-1]
+    assert (last["score_il"], last["score_rl"], last["action"], last["winner"]) == (s_il, s_rl, action, winner)
+
+
+def test_decide_thresholds_are_inclusive():
+    assert decide(2.0, 1.0, 1.0, 10.0) == ("keep", None)
+    assert decide(11.0, 1.0, 1.0, 10.0) == ("replace", "il")
+    assert decide(1.0, 1.5 + 1e-9 + 1.0, 1.0, 10.0) == ("merge", "rl")
+
+
+def test_competition_unknown_module_is_clear_error():
+    m = FakeModule()
+    comp = Competition(modules=["planning_head", "no_such_module"])
+    with pytest.raises(ValueError, match="no_such_module"):
+        comp.setup(None, m, "fit")
+
+
+def test_competition_needs_two_actors():
+    m = FakeModule()
+    del m.actors["rl"]
+    with pytest.raises(ValueError, match="IL and an RL actor"):
+        Competition().setup(None, m, "fit")
+
+
+def test_competition_state_roundtrip():
+    c = Competition()
+    c.acc, c.wins, c.comparisons = {"il": 1.5, "rl": 2.0}, {"il": 3, "rl": 1}, 4
+    d = Competition()
+    d.load_state_dict(c.state_dict())
+    assert (d.acc, d.wins, d.comparisons) == (c.acc, c.wins, c.comparisons)
+
+
+def test_ema_critic_update_exact():
+    m = FakeModule()
+    with torch.no_grad():
+        for p in m.critic.parameters():
+            p.add_(1.0)
+    ref0 = [p.clone() for p in m.reference_critic.parameters()]
+    cb = EMACritic(decay=0.9)
+    cb.on_train_batch_end(None, m, None, None, 0)
+    for r0, r, c in zip(ref0, m.reference_critic.parameters(), m.critic.parameters()):
+        assert torch.allclose(r, 0.9 * r0 + 0.1 * c, rtol=1e-6, atol=1e-7)
+    assert cb.updates == 1 and cb.state_dict()["updates"] == 1
+
+
+def test_ema_update_decay_zero_copies():
+    a, b = nn.Linear(3, 3), nn.Linear(3, 3)
+    ema_update(a, b, 0.0)
+    assert torch.equal(a.weight, b.weight)
+
+
+def test_causal_mask_sets_masks_and_hparams():
+    m = FakeModule()
+    CausalMask(il="ar", rl="none").setup(None, m, "fit")
+    assert m.actors["il"].mask == "ar" and m.actors["rl"].mask == "none"
+    assert m.hparams["il_mask"] == "ar"
+    with pytest.raises(ValueError, match="one of"):
+        CausalMask(il="sideways")

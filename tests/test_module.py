@@ -1,0 +1,113 @@
+"""CoIRLModule on schema-valid random batches: gradient flow of each loss, strategies, NaN guard."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from coirl.module import CoIRLModule
+from tests.batch_factory import make_batch
+
+TINY = dict(
+    backbone="small_cnn", small_cnn_channels=(8, 16), embed_dims=16, num_heads=2, ffn_dims=32, dropout=0.0,
+    queries_per_view=1, depth_bins=4, group_size=4, wm_layers=1, critic_layers=1,
+)
+
+
+def tiny_module(**kw) -> CoIRLModule:
+    torch.manual_seed(0)
+    return CoIRLModule(**{**TINY, **kw})
+
+
+def _touched(module: torch.nn.Module) -> bool:
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
+def _grads(m: CoIRLModule, loss: torch.Tensor) -> dict[str, bool]:
+    m.zero_grad(set_to_none=True)
+    loss.backward()
+    return {
+        "backbone": any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.encoder.backbone_parameters()),
+        "il": _touched(m.actors["il"]),
+        "rl": _touched(m.actors["rl"]),
+        "critic": _touched(m.critic),
+        "wm": _touched(m.world_model),
+        "ref": _touched(m.reference_critic),
+    }
+
+
+def _outputs(m: CoIRLModule, batch: dict) -> dict:
+    return {n: m.perceive(n, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"]) for n in m.actors}
+
+
+def test_actor_loss_reaches_rl_actor_and_backbone_only():
+    m = tiny_module()
+    b = make_batch()
+    outs = _outputs(m, b)
+    losses, _ = m.rl_losses(b, outs["rl"])
+    g = _grads(m, losses["act"])
+    assert g == {"backbone": True, "il": False, "rl": True, "critic": False, "wm": False, "ref": False}
+
+
+def test_critic_loss_reaches_only_the_critic():
+    m = tiny_module()
+    b = make_batch()
+    losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+    g = _grads(m, losses["cri"])
+    assert g == {"backbone": False, "il": False, "rl": False, "critic": True, "wm": False, "ref": False}
+
+
+def test_bc_loss_reaches_rl_actor_and_backbone():
+    m = tiny_module()
+    b = make_batch()
+    losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+    g = _grads(m, losses["bc"])
+    assert g["rl"] and g["backbone"] and not (g["il"] or g["critic"] or g["wm"])
+
+
+def test_world_model_loss_reaches_world_model_and_il_side_only():
+    m = tiny_module()
+    b = make_batch()
+    il = m.il_losses(b, _outputs(m, b)["il"], "il")
+    g = _grads(m, il["wm"])
+    assert g == {"backbone": True, "il": True, "rl": False, "critic": False, "wm": True, "ref": False}
+
+
+@pytest.mark.parametrize("strategy", ["decoupled", "loss_merging", "interval", "two_stage", "pure_il", "pure_rl"])
+def test_strategies_build_the_right_actors(strategy):
+    m = tiny_module(strategy=strategy, deploy_actor="rl" if strategy == "pure_rl" else "il")
+    expected = {"decoupled": {"il", "rl"}, "pure_rl": {"rl"}}.get(strategy, {"il"})
+    assert set(m.actors) == expected
+    assert (m.critic is None) == (strategy == "pure_il")
+
+
+def test_active_losses_schedule():
+    assert [tiny_module(strategy="interval").active_losses(s) for s in range(3)] == [(True, False), (False, True), (True, False)]
+    ts = tiny_module(strategy="two_stage", rl_start_step=5)
+    assert ts.active_losses(4) == (True, False) and ts.active_losses(5) == (False, True)
+
+
+def test_bad_option_is_clear_error():
+    with pytest.raises(ValueError, match="model.strategy='mixed'"):
+        tiny_module(strategy="mixed")
+    with pytest.raises(ValueError, match="model.reward"):
+        tiny_module(reward={"no_such_term": True})
+
+
+@pytest.mark.parametrize("method", ["pggs", "ppo_lite", "cql"])
+def test_rl_methods_give_finite_losses(method):
+    m = tiny_module(rl_method=method, sampling="naive" if method == "pggs" else "step_aware")
+    b = make_batch()
+    losses, diag = m.rl_losses(b, _outputs(m, b)["rl"])
+    assert all(torch.isfinite(v) for v in losses.values()) and "act" in losses
+
+
+def test_temporal_variant_uses_past_frames():
+    m = tiny_module(num_past_frames=2)
+    b = make_batch(past=2)
+    out = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"])
+    b2 = dict(b, img_past=b["img_past"] + 1.0)
+    out2 = m.perceive("il", b2["img"], b2["lidar2img"], b2["ego_fut_cmd"], b2["img_past"])
+    assert not torch.allclose(out["mu"], out2["mu"])
+    with pytest.raises(ValueError, match="img_past"):
+        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None)
