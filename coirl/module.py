@@ -43,7 +43,7 @@ from coirl.model import Actor, Critic, ImageEncoder, LatentWorldModel
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
 from coirl.rl import losses as L
-from coirl.rl.sampling import naive_sample, step_aware_sample
+from coirl.rl.sampling import gaussian_log_prob, naive_sample, step_aware_sample
 from coirl.schedule import warmup_cosine
 
 STRATEGIES = ("decoupled", "loss_merging", "interval", "two_stage", "pure_il", "pure_rl")
@@ -95,7 +95,6 @@ class CoIRLModule(pl.LightningModule):
         rl_weight: float = 1.0,
         critic_weight: float = 1.0,
         ppo_clip: float = 0.2,
-        ppo_epochs: int = 2,
         cql_alpha: float = 1.0,
         reward: dict[str, Any] | None = None,
         # optimisation (REFERENCE s.1)
@@ -183,6 +182,14 @@ class CoIRLModule(pl.LightningModule):
             self.critic = None
             self.reference_critic = None
 
+        # PPO-lite samples from the previous iterate of the RL actor (the behaviour policy)
+        self.behaviour_actor = (
+            copy.deepcopy(self.actors[self.rl_name]).requires_grad_(False)
+            if rl_method == "ppo_lite" and self.rl_name is not None
+            else None
+        )
+        # CQL-style offline RL: a Q(s, tau) critic = critic over tokens fused with the trajectory
+        self.q_fuse = nn.Linear(embed_dims + 2 * n_steps, embed_dims) if rl_method == "cql" else None
         self.register_buffer("mean_traj_table", torch.zeros(3, n_steps, 2), persistent=True)
         self.metrics = nn.ModuleDict()
         for stage in ("val", "test"):
@@ -213,6 +220,7 @@ class CoIRLModule(pl.LightningModule):
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
         out = self.actors[actor].plan(tokens, cmd)
         out["tokens"] = tokens
+        out["feats"] = (feats, hw, h_w)
         return out
 
     def forward(self, batch: dict) -> Tensor:
@@ -244,8 +252,20 @@ class CoIRLModule(pl.LightningModule):
         mu, sigma = cur["mu"], cur["sigma"]
         B, n, _ = mu.shape
         sample = step_aware_sample if hp.sampling == "step_aware" else naive_sample
-        s = sample(mu, sigma, hp.group_size)
-        actions, logp = s["actions"], s["logp"]  # [B, K, G, n, 2], [B, K, G]
+        if self.behaviour_actor is not None:
+            # PPO-lite: roll out the behaviour policy (previous iterate), score under the current one
+            feats, hw, h_w = cur["feats"]
+            with torch.no_grad():
+                old = self.behaviour_actor.plan(
+                    self.behaviour_actor.encode(feats.detach(), hw, batch["lidar2img"], h_w), batch["ego_fut_cmd"]
+                )
+            s = sample(old["mu"], old["sigma"], hp.group_size)
+            logp_old = s["logp"].detach()
+            logp = gaussian_log_prob(s["actions"], mu[:, None, None], sigma[:, None, None]).sum(-1)
+        else:
+            s = sample(mu, sigma, hp.group_size)
+            logp = s["logp"]
+        actions = s["actions"]  # [B, K, G, n, 2]; logp [B, K, G]
         K, G = actions.shape[1], actions.shape[2]
         terms = compute_rewards(actions.reshape(B, K * G, n, 2), batch, self.reward_cfg)
         rewards = terms["reward"].reshape(B, K, G, n)
@@ -271,20 +291,31 @@ class CoIRLModule(pl.LightningModule):
         else:
             advantage = adv_fns.pggs(returns)["advantage"]
         if method == "ppo_lite":
-            losses["act"] = L.ppo_lite_loss(logp, logp.detach(), advantage, clip=hp.ppo_clip)
+            losses["act"] = L.ppo_lite_loss(logp, logp_old, advantage, clip=hp.ppo_clip)
         elif method == "cql":
-            # Pure offline RL: a Q critic on (s, tau); dataset transitions are the expert's.
-            losses["act"] = L.actor_loss(logp, advantage)
-            q_s = self.critic(state)
+            # Pure offline RL: Q(s, tau) learnt from dataset transitions only (the expert's
+            # trajectory and its reward), with the conservative penalty on sampled actions;
+            # the actor follows z-scored Q of its samples. No world model.
+            q_expert = self.q_value(state, batch["ego_fut_trajs"][:, None])[:, 0]  # [B]
+            q_samp = self.q_value(state, actions.flatten(1, 2))  # [B, K*G]
             expert_ret = compute_rewards(batch["ego_fut_trajs"][:, None], batch, self.reward_cfg)["reward"].sum(-1)[:, 0]
             losses["cri"] = hp.critic_weight * (
-                (q_s - expert_ret.detach()).pow(2).mean() + L.cql_penalty(q_s, returns.flatten(1).detach(), hp.cql_alpha)
+                (q_expert - expert_ret).pow(2).mean() + L.cql_penalty(q_expert, q_samp, hp.cql_alpha)
             )
-            diag.update(v_s=q_s.mean())
+            advantage = adv_fns.group_zscore(q_samp.detach().reshape(B, K, G))
+            losses["act"] = L.actor_loss(logp, advantage)
+            diag.update(v_s=q_expert.mean())
         else:
             losses["act"] = L.actor_loss(logp, advantage)
         diag["advantage_abs"] = advantage.abs().mean()
         return losses, diag
+
+    def q_value(self, state: Tensor, traj: Tensor) -> Tensor:
+        """Q(s, tau) of the CQL ablation: state ``[B, N_t, D]``, traj ``[B, M, n, 2]`` -> ``[B, M]``."""
+        B, M = traj.shape[:2]
+        tok = state[:, None].expand(B, M, *state.shape[1:])
+        flat = traj.flatten(2)[:, :, None, :].expand(B, M, state.shape[1], traj.shape[2] * 2)
+        return self.critic(self.q_fuse(torch.cat([tok, flat], dim=-1)))
 
     def active_losses(self, step: int) -> tuple[bool, bool]:
         """(IL active, RL active) at iteration ``step`` for the strategy."""
@@ -352,6 +383,9 @@ class CoIRLModule(pl.LightningModule):
             optimizers[0].step()
             for opt in optimizers[1:]:
                 opt.optimizer.step()
+        if self.behaviour_actor is not None and self.rl_name is not None:
+            self.behaviour_actor.load_state_dict(self.actors[self.rl_name].state_dict())
+            self.behaviour_actor.set_mask(self.actors[self.rl_name].mask)
         if bad:
             optimizers[0].step()  # all grads are None: a no-op that still advances global_step
         schedulers = self.lr_schedulers()
@@ -495,6 +529,8 @@ class CoIRLModule(pl.LightningModule):
             rl_side += list(self.actors[self.rl_name].parameters())
         if self.critic is not None:
             rl_side += list(self.critic.parameters())
+        if self.q_fuse is not None:
+            rl_side += list(self.q_fuse.parameters())
         rl_lr = hp.rl_lr if hp.rl_lr is not None else hp.lr
         groups = [{"params": backbone, "lr": hp.lr * hp.backbone_lr_mult}, {"params": il_side, "lr": hp.lr}]
         opts = [torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay)]

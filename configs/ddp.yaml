@@ -4,6 +4,6 @@
 trainer:
   accelerator: gpu
   devices: 8
-  strategy: ddp
+  strategy: ddp_find_unused_parameters_true  # the IL actor's sigma head and, with mask none, the waypoint attention get no gradient; interval/two-stage steps touch subsets
   precision: bf16-mixed
   sync_batchnorm: false

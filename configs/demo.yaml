@@ -13,7 +13,7 @@ model:
   lr: 1.0e-03
   backbone_lr_mult: 1.0
   warmup_steps: 50
-  group_size: 32
+  group_size: 16
 data:
   dataroot: data/synth-demo
   version: v1.0-synth

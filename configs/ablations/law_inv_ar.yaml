@@ -1,0 +1,7 @@
+# base: ../law.yaml
+# Causality table: LAW (inv. AR), the inverse causal mask set by the CausalMask callback.
+trainer:
+  callbacks+:
+    - class_path: coirl.callbacks.CausalMask
+      init_args:
+        il: inverse
