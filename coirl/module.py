@@ -448,7 +448,8 @@ class CoIRLModule(pl.LightningModule):
                 continue
             name = key[len(stage) + 1 :]
             values = metric.compute()
-            count = values.pop("count", None)
+            count_keys = [k for k in values if k.endswith("count")]
+            count = values.pop(count_keys[0]) if count_keys else None
             self.log_dict({k: v for k, v in values.items()}, sync_dist=False)
             table[name] = {k.rsplit("/", 1)[-1]: float(v) for k, v in values.items()}
             if count is not None:

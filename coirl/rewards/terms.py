@@ -1,0 +1,258 @@
+"""Per-step rewards of sampled trajectories and the actors' competition score.
+
+Reward of step t (REFERENCE section 2, **Decision**; paper section 3.3, eq. 3.3):
+
+    r_t = imitation_t x collision_t x map_t x range_t x ego_fut_masks_t
+
+with every factor optional (:class:`RewardConfig`).
+
+- imitation_t = exp(-||p_t - p_t^e||) on cumulative positions (the release),
+  or on per-step displacements (the paper's eq. 3.3 on actions).
+- collision_t = 1 - [the ego box at step t overlaps any valid agent's future box
+  at step t] (exact oriented-box SAT, all agent classes).  Steps where the
+  expert's own box collides count as collision-free
+  (``ignore_expert_collisions``).
+- map_t: sample points of the oriented ego box (corners, edge points, centre)
+  looked up in ``drivable_bev``; the *fraction* of points on drivable cells
+  (``map_reduce="fraction"``, default: a graded signal for the group-relative
+  advantages), or 1 only if every point is drivable (``map_reduce="all"``).
+  Points outside the 100 m BEV window count as off-road.
+- range_t: the release's ``in_range``: 0 for the whole trajectory if any of its
+  first ``range_steps`` waypoints leaves |x| <= range_x, |y| <= range_y.
+
+The individual terms are returned unmasked; only ``'reward'`` carries the mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev
+
+_BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
+
+
+@dataclass
+class RewardConfig:
+    """Which reward terms are on and how they are computed (see module docstring)."""
+
+    imitation: bool = True
+    imitation_on: str = "position"  # "position" (release) or "displacement" (paper eq. 3.3)
+    collision: bool = True
+    collision_box: str = "oriented"  # "oriented" (planned heading) or "metric" (unrotated, yaw = pi/2)
+    map: bool = True
+    map_samples: int = 3  # points per box edge, corners included; plus the centre
+    map_reduce: str = "fraction"  # "fraction" of points on-road, or "all" (1 iff every point on-road)
+    range_box: bool = False
+    range_x: float = 15.0
+    range_y: float = 30.0
+    range_steps: int = 4
+    ignore_expert_collisions: bool = True
+    ego_length: float = 4.084
+    ego_width: float = 1.85
+    ego_forward_offset: float = 0.5
+    backend: str = "torch"  # "torch" (batched) or "fcl" (python-fcl reference loop, CPU, slow)
+
+    def __post_init__(self) -> None:
+        checks = {
+            "imitation_on": (self.imitation_on, ("position", "displacement")),
+            "collision_box": (self.collision_box, ("oriented", "metric")),
+            "map_reduce": (self.map_reduce, ("fraction", "all")),
+            "backend": (self.backend, ("torch", "fcl")),
+        }
+        for name, (value, allowed) in checks.items():
+            if value not in allowed:
+                raise ValueError(f"RewardConfig.{name} must be one of {allowed}, got {value!r}")
+        if self.map_samples < 2:
+            raise ValueError(f"RewardConfig.map_samples must be >= 2 (corners included), got {self.map_samples}")
+        if self.range_steps < 1:
+            raise ValueError(f"RewardConfig.range_steps must be >= 1, got {self.range_steps}")
+
+
+def _require(batch: dict, keys: tuple[str, ...], where: str) -> None:
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"{where}: batch is missing {missing} (see coirl.datamodules.schema)")
+
+
+def _box_to_fcl(box: np.ndarray):
+    import fcl
+
+    c, s = float(np.cos(box[4])), float(np.sin(box[4]))
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    tf = fcl.Transform(rot, np.array([float(box[0]), float(box[1]), _BOX_HEIGHT / 2]))
+    return fcl.CollisionObject(fcl.Box(float(box[2]), float(box[3]), _BOX_HEIGHT), tf)
+
+
+def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Tensor:
+    """Reference oriented-box overlap with python-fcl (CPU loop; for cross-checks).
+
+    Each 2D box becomes an ``fcl.Box(length, width, 2 m)`` at z = 1 m rotated
+    about z by its yaw; fcl counts touching boxes as colliding, like
+    :func:`coirl.rewards.geometry.boxes_overlap`.  One fcl object is built per
+    input box (not per pair), then ``fcl.collide`` runs on every broadcast pair.
+
+    Args:
+        a: ``[..., 5]`` boxes; b: ``[..., 5]`` boxes broadcastable against ``a``.
+        active: optional bool mask of the broadcast shape; pairs where it is
+            False are skipped and reported as False.
+
+    Returns:
+        ``bool [...]`` on ``a``'s device.
+    """
+    import fcl
+
+    shape = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    a_np = a.detach().double().cpu().reshape(-1, 5).numpy()
+    b_np = b.detach().double().cpu().reshape(-1, 5).numpy()
+    ia = torch.arange(a_np.shape[0]).reshape(a.shape[:-1]).expand(shape).reshape(-1).tolist()
+    ib = torch.arange(b_np.shape[0]).reshape(b.shape[:-1]).expand(shape).reshape(-1).tolist()
+    act = [True] * len(ia) if active is None else active.expand(shape).reshape(-1).tolist()
+    objs_a = [_box_to_fcl(x) for x in a_np]
+    objs_b = [_box_to_fcl(x) for x in b_np]
+    request = fcl.CollisionRequest()
+    out = [False] * len(ia)
+    for k, (i, j, on) in enumerate(zip(ia, ib, act)):
+        if on:
+            out[k] = fcl.collide(objs_a[i], objs_b[j], request, fcl.CollisionResult()) > 0
+    return torch.tensor(out, dtype=torch.bool, device=a.device).reshape(shape)
+
+
+def _agent_valid(batch: dict) -> Tensor:
+    """``bool [B, A, n]``: agent exists (not padding) and has a box at step t."""
+    return batch["agent_valid"].bool()[..., None] & (batch["agent_fut_masks"] > 0)
+
+
+def collision_flags(ego_boxes: Tensor, agent_boxes: Tensor, agent_valid: Tensor, backend: str = "torch") -> Tensor:
+    """Whether each ego box overlaps any valid agent box at the same step.
+
+    Args:
+        ego_boxes: ``[B, M, n, 5]`` ego boxes of M trajectories.
+        agent_boxes: ``[B, A, n, 5]`` agent future boxes.
+        agent_valid: ``bool [B, A, n]``.
+        backend: "torch" (batched SAT) or "fcl" (reference loop).
+
+    Returns:
+        ``bool [B, M, n]``.
+    """
+    ego = ego_boxes[:, :, None]  # [B, M, 1, n, 5]
+    agents = agent_boxes[:, None]  # [B, 1, A, n, 5]
+    valid = agent_valid[:, None]  # [B, 1, A, n]
+    if backend == "fcl":
+        hit = boxes_overlap_fcl(ego, agents, active=valid)
+    else:
+        hit = boxes_overlap(ego, agents) & valid
+    return hit.any(dim=2)
+
+
+def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) -> dict[str, Tensor]:
+    """Per-step rewards of M candidate trajectories (paper section 3.3).
+
+    Args:
+        traj: ``[B, M, n, 2]`` per-step displacements of M trajectories.
+        batch: the schema batch; uses ``ego_fut_trajs``, ``ego_fut_masks`` and,
+            per enabled term, ``agent_fut_boxes``, ``agent_fut_masks``,
+            ``agent_valid`` (collision) and ``drivable_bev`` (map).
+        cfg: the reward configuration (default :class:`RewardConfig`).
+
+    Returns:
+        dict of ``[B, M, n]`` float tensors: ``'reward'`` (masked product) and
+        each enabled term among ``'imitation'``, ``'collision'``, ``'map'``,
+        ``'range'`` (unmasked).
+    """
+    cfg = cfg or RewardConfig()
+    _require(batch, ("ego_fut_trajs", "ego_fut_masks"), "compute_rewards")
+    if traj.dim() != 4 or traj.shape[-1] != 2:
+        raise ValueError(f"compute_rewards: traj must be [B, M, n, 2] displacements, got {tuple(traj.shape)}")
+    expert = batch["ego_fut_trajs"].to(traj)
+    if expert.shape != (traj.shape[0], traj.shape[2], 2):
+        raise ValueError(
+            f"compute_rewards: ego_fut_trajs {tuple(expert.shape)} does not match traj {tuple(traj.shape)} (want [B, n, 2])"
+        )
+    mask = batch["ego_fut_masks"].to(traj)
+    pos = traj.cumsum(dim=-2)  # [B, M, n, 2]
+    pos_e = expert.cumsum(dim=-2)  # [B, n, 2]
+    terms: dict[str, Tensor] = {}
+
+    if cfg.imitation:
+        if cfg.imitation_on == "position":
+            err = (pos - pos_e[:, None]).norm(dim=-1)
+        else:
+            err = (traj - expert[:, None]).norm(dim=-1)
+        terms["imitation"] = torch.exp(-err)
+
+    ego_kw = dict(length=cfg.ego_length, width=cfg.ego_width, forward_offset=cfg.ego_forward_offset)
+    if cfg.collision:
+        _require(batch, ("agent_fut_boxes", "agent_fut_masks", "agent_valid"), "compute_rewards (collision term)")
+        agents = batch["agent_fut_boxes"].to(traj)
+        valid = _agent_valid(batch)
+        oriented = cfg.collision_box == "oriented"
+        ego = ego_boxes_from_plan(pos, traj, oriented=oriented, **ego_kw)
+        hit = collision_flags(ego, agents, valid, cfg.backend)  # [B, M, n]
+        if cfg.ignore_expert_collisions:
+            ego_e = ego_boxes_from_plan(pos_e[:, None], expert[:, None], oriented=oriented, **ego_kw)
+            hit = hit & ~collision_flags(ego_e, agents, valid, cfg.backend)
+        terms["collision"] = 1.0 - hit.to(traj.dtype)
+
+    if cfg.map:
+        _require(batch, ("drivable_bev",), "compute_rewards (map term)")
+        ego = ego_boxes_from_plan(pos, traj, oriented=True, **ego_kw)
+        on_road = points_in_bev(box_sample_points(ego, cfg.map_samples), batch["drivable_bev"].to(traj.device))
+        if cfg.map_reduce == "fraction":
+            terms["map"] = on_road.to(traj.dtype).mean(dim=-1)
+        else:
+            terms["map"] = on_road.all(dim=-1).to(traj.dtype)
+
+    if cfg.range_box:
+        head = pos[..., : cfg.range_steps, :]
+        inside = (head[..., 0].abs() <= cfg.range_x) & (head[..., 1].abs() <= cfg.range_y)
+        terms["range"] = inside.all(dim=-1, keepdim=True).to(traj.dtype).expand_as(pos[..., 0])
+
+    reward = mask[:, None].expand_as(pos[..., 0]).clone()
+    for value in terms.values():
+        reward = reward * value
+    return {"reward": reward, **terms}
+
+
+def competition_score(traj: Tensor, batch: dict, cfg: RewardConfig | None = None, kind: str = "reward") -> Tensor:
+    """Per-sample score of an actor's mean trajectory for the competition (paper section 3.4).
+
+    Args:
+        traj: ``[B, n, 2]`` per-step displacements (the actor's mean plan).
+        batch: the schema batch.
+        cfg: the reward configuration.
+        kind: ``"reward"`` (**Decision**, REFERENCE section 2): mean over valid
+            steps of the training reward; ``"release"``: (no collision at any
+            valid step) x mean over valid steps of exp(-||d_t - d_t^e||) on
+            displacements, the collision term configured as in ``cfg``.
+
+    Returns:
+        ``[B]`` scores (0 for samples without any valid step).
+    """
+    cfg = cfg or RewardConfig()
+    if traj.dim() != 3 or traj.shape[-1] != 2:
+        raise ValueError(f"competition_score: traj must be [B, n, 2] displacements, got {tuple(traj.shape)}")
+    mask = batch["ego_fut_masks"].to(traj)
+    denom = mask.sum(dim=-1).clamp(min=1.0)
+    if kind == "reward":
+        reward = compute_rewards(traj[:, None], batch, cfg)["reward"][:, 0]
+        return reward.sum(dim=-1) / denom
+    if kind == "release":
+        expert = batch["ego_fut_trajs"].to(traj)
+        imit = torch.exp(-(traj - expert).norm(dim=-1))
+        score = (imit * mask).sum(dim=-1) / denom
+        if cfg.collision:
+            col_cfg = RewardConfig(
+                imitation=False, collision=True, collision_box=cfg.collision_box, map=False, range_box=False,
+                ignore_expert_collisions=cfg.ignore_expert_collisions, ego_length=cfg.ego_length,
+                ego_width=cfg.ego_width, ego_forward_offset=cfg.ego_forward_offset, backend=cfg.backend,
+            )
+            free = compute_rewards(traj[:, None], batch, col_cfg)["collision"][:, 0]
+            collided = ((1.0 - free) * mask).sum(dim=-1) > 0
+            score = score * (~collided).to(traj.dtype)
+        return score
+    raise ValueError(f"competition_score: kind must be 'reward' or 'release', got {kind!r}")
