@@ -66,7 +66,7 @@ def expand_configs(argv: list[str]) -> list[str]:
     return out
 
 
-def _lightning_cli(argv: list[str]) -> None:
+def _lightning_cli(argv: list[str]):
     from lightning.pytorch.cli import LightningCLI
 
     from coirl.datamodules import NuScenesDataModule
@@ -76,36 +76,38 @@ def _lightning_cli(argv: list[str]) -> None:
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
 
-        def before_fit(self) -> None:
-            _check_ckpt(self)
-
-        def before_validate(self) -> None:
-            _check_ckpt(self)
-
-        def before_test(self) -> None:
-            _check_ckpt(self)
-
-        def before_predict(self) -> None:
-            _check_ckpt(self)
+        def _set_seed(self) -> None:  # runs first after parsing: check inputs before anything prints
+            _check_inputs(self.config[self.subcommand] if self.subcommand else self.config)
+            super()._set_seed()
 
         def after_fit(self) -> None:
             if self.config[self.subcommand].get("test_after_fit"):
                 self.trainer.test(self.model, datamodule=self.datamodule)
 
-    CoIRLCLI(
-        CoIRLModule,
-        NuScenesDataModule,
-        args=argv,
-        parser_kwargs={"parser_mode": "omegaconf", "exit_on_error": False},
-        save_config_kwargs={"overwrite": True},
-        auto_configure_optimizers=False,
-    )
+    saved, sys.argv = sys.argv, sys.argv[:1]  # the expanded args replace the command line
+    try:
+        return CoIRLCLI(
+            CoIRLModule,
+            NuScenesDataModule,
+            args=argv,
+            parser_kwargs={"parser_mode": "omegaconf", "exit_on_error": False},
+            save_config_kwargs={"overwrite": True},
+            auto_configure_optimizers=False,
+        )
+    finally:
+        sys.argv = saved
 
 
-def _check_ckpt(cli) -> None:
-    ckpt = cli.config[cli.subcommand].get("ckpt_path")
+def _check_inputs(cfg) -> None:
+    """Fail before anything is built (one error line): missing checkpoint, dataroot without data."""
+    ckpt = cfg.get("ckpt_path")
     if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not os.path.isfile(ckpt):
         raise UserError(f"checkpoint not found: {ckpt} (--ckpt_path)")
+    data = cfg.get("data")
+    if data is not None and not data.get("synthesize"):
+        from coirl.datamodules.prepare import validate_dataroot
+
+        validate_dataroot(data.get("dataroot"), data.get("version"))
 
 
 def _data_cli(argv: list[str]) -> None:
@@ -156,14 +158,15 @@ def _data_cli(argv: list[str]) -> None:
         print(f"{len(tokens)} tokens written to {args.out}")
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None):
+    """Entry point; returns the LightningCLI object (for in-process use and tests)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("COIRL_DEBUG", "") not in ("", "0")
     try:
         if argv and argv[0] == "data":
             _data_cli(argv[1:])
-        else:
-            _lightning_cli(expand_configs(argv))
+            return None
+        return _lightning_cli(expand_configs(argv))
     except Exception as err:  # noqa: BLE001 - turned into one line below
         if debug or not _is_user_error(err):
             raise

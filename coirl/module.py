@@ -119,7 +119,11 @@ class CoIRLModule(pl.LightningModule):
         _check_choice("rl_method", rl_method, RL_METHODS)
         _check_choice("sampling", sampling, SAMPLINGS)
         _check_choice("nan_policy", nan_policy, NAN_POLICIES)
-        self.save_hyperparameters()
+        # Evaluation options are not hyperparameters: LightningCLI re-applies a checkpoint's
+        # hyperparameters over the command line, and these must stay choosable at test time.
+        self.save_hyperparameters(ignore=["metric_protocol", "metric_averaging", "test_output", "log_figures"])
+        self.metric_protocol, self.metric_averaging = metric_protocol, metric_averaging
+        self.test_output, self.log_figures = test_output, log_figures
         self.automatic_optimization = False
         hp = self.hparams
         try:
@@ -423,14 +427,14 @@ class CoIRLModule(pl.LightningModule):
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         plans = self._eval_step("val", batch, batch_idx)
-        if batch_idx == 0 and self.hparams.log_figures:
+        if batch_idx == 0 and self.log_figures:
             self._figure_sample = {"batch": {k: (v[:1].cpu() if torch.is_tensor(v) else v[:1]) for k, v in batch.items()},
                                    "plans": {k: v[:1].cpu() for k, v in plans.items()}}
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
         plans = self._eval_step("test", batch, batch_idx)
         for name, p in plans.items():
-            err = planning_errors(p, batch, protocol=self.hparams.metric_protocol)
+            err = planning_errors(p, batch, protocol=self.metric_protocol)
             rec = self._test_records.setdefault(name, {})
             pos = p.cumsum(1).cpu()
             for i, tok in enumerate(batch["token"]):
@@ -483,7 +487,7 @@ class CoIRLModule(pl.LightningModule):
                     records.setdefault(name, {}).update(rec)
         if self.trainer.is_global_zero:
             print(format_table(table, deploy=self.hparams.deploy_actor))
-            path = self.hparams.test_output
+            path = self.test_output
             if path is None:
                 root = self.trainer.log_dir or self.trainer.default_root_dir
                 path = os.path.join(root, "test_results.json")

@@ -1,0 +1,526 @@
+"""The nuScenes LightningDataModule: cache -> datasets -> batches per :mod:`.schema`.
+
+Images: each view is resized directly to ``image_size = (W, H)`` (default
+(640, 384), LAW's input tensor size for 1600 x 900 cameras; the aspect change
+is harmless because ``lidar2img`` is rescaled per axis: rows 0 and 1 are
+multiplied by ``W / w`` and ``H / h`` of that camera's original size), then
+normalised with ``normalize_mean/std`` (ImageNet, 0-1 scale).
+
+Image cache (``image_cache=True``): resized uint8 views live in one file
+``<cache>/images-chw-<W>x<H>.u8`` (a sparse numpy memmap created atomically by
+``prepare_data``): a flag byte per sample, then ``[N, V, 3, H, W]`` RGB pixels.  A
+sample is decoded once, its pixels written, then its flag set, so a reader
+never takes a half-written sample; every process (DataLoader workers, DDP
+ranks) shares the file.  Pixels are stored channel-first, ready for torch.  Skipped with a warning above ``image_cache_max_gb``.
+
+Augmentation (``augment=True``, train only): torchvision v2 ``ColorJitter``
+per view, drawn from torch's RNG, which Lightning / the DataLoader seed per
+worker from the train loader's seeded generator (deterministic for a seed).
+
+Temporal variant: ``img_past [P, V, 3, H, W]`` holds T-1..T-P, walking
+``prev_idx``; at a scene start the earliest available frame repeats.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from .cache import Cache, DataError, load_cache
+from .prepare import cache_path, expected_settings, prepare, validate_dataroot
+from .schema import (AGENT_HUMAN, AGENT_VEHICLE, BEV_SIZE, CAMERAS, EVAL_RANGE_X, EVAL_RANGE_Y, N_FUTURE,
+                     N_HISTORY, agent_group)
+
+log = logging.getLogger(__name__)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+V = len(CAMERAS)
+_FLAG_BYTES_ALIGN = 4096
+
+# ----------------------------------------------------------------------------- splits
+
+
+def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]:
+    """Official splits (``create_splits_scenes``) updated by ``<dataroot>/<version>/splits.json``."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    splits = {k: list(v) for k, v in create_splits_scenes().items()}
+    f = Path(dataroot) / version / "splits.json"
+    if f.exists():
+        try:
+            custom = json.loads(f.read_text())
+        except json.JSONDecodeError as e:
+            raise DataError(f"{f}: invalid JSON ({e.msg} at line {e.lineno})") from None
+        if not isinstance(custom, dict) or not all(isinstance(v, list) for v in custom.values()):
+            raise DataError(f"{f}: must be an object {{split: [scene names]}}")
+        splits.update(custom)
+    return splits
+
+
+def read_token_file(path: str | Path) -> list[str]:
+    """Sample tokens, one per line (blank lines and '#' comments ignored)."""
+    p = Path(path)
+    if not p.exists():
+        raise DataError(f"token file {p} not found")
+    toks = [ln.strip() for ln in p.read_text().splitlines()]
+    toks = [t for t in toks if t and not t.startswith("#")]
+    if not toks:
+        raise DataError(f"token file {p} lists no tokens")
+    return toks
+
+
+def location_matches(location: str, cities: list[str] | None) -> bool:
+    """True if ``cities`` is None or one entry equals or prefixes ``location`` ("singapore")."""
+    return cities is None or any(location == c or location.startswith(c) for c in cities)
+
+
+def select_indices(cache: Cache, splits: dict[str, list[str]], split: str, cities: list[str] | None = None,
+                   token_file: str | None = None, option: str = "split") -> np.ndarray:
+    """Cache indices of a split's samples, filtered by cities and a token file, in cache order.
+
+    Raises:
+        DataError: unknown split (lists the known ones), empty selection, or
+            a token-file token outside the selection.
+    """
+    if split not in splits:
+        raise DataError(f"{option} {split!r} unknown; available: {', '.join(sorted(splits))}")
+    wanted = set(splits[split])
+    scenes, locs = cache.meta["scenes"], cache.meta["scene_locations"]
+    keep_scene = np.array([s in wanted and location_matches(loc, cities) for s, loc in zip(scenes, locs)], bool)
+    idx = np.flatnonzero(keep_scene[cache.arrays["scene_idx"]]) if len(scenes) else np.zeros(0, np.int64)
+    if len(idx) == 0:
+        where = f" with cities {cities}" if cities is not None else ""
+        raise DataError(f"{option} {split!r}{where} selects no samples of {cache.path}; its scenes: "
+                        f"{', '.join(sorted(set(scenes)))[:300]}; locations: {sorted(set(locs))}")
+    if token_file is not None:
+        toks = read_token_file(token_file)
+        pos = {cache.meta["tokens"][i]: i for i in idx}
+        missing = [t for t in toks if t not in pos]
+        if missing:
+            raise DataError(f"token file {token_file}: token {missing[0]} is not a sample of {option} {split!r} "
+                            f"({len(missing)} of {len(toks)} missing)")
+        idx = np.sort(np.asarray([pos[t] for t in dict.fromkeys(toks)], np.int64))
+    return idx
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def read_image(path: str | Path, size_wh: tuple[int, int]) -> np.ndarray:
+    """RGB uint8 ``[H, W, 3]`` of an image file resized to ``size_wh``."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(f"image file {path} not found or not readable")
+    w, h = size_wh
+    if img.shape[1] != w or img.shape[0] != h:
+        interp = cv2.INTER_AREA if img.shape[1] > w else cv2.INTER_LINEAR
+        img = cv2.resize(img, (w, h), interpolation=interp)
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+class ImageStore:
+    """Resized uint8 views of every cache sample in one shared memmap file (see module docstring)."""
+
+    def __init__(self, path: Path, n: int, size_wh: tuple[int, int]):
+        self.path, self.n, self.size_wh = Path(path), n, tuple(size_wh)
+        self.offset = -(-n // _FLAG_BYTES_ALIGN) * _FLAG_BYTES_ALIGN
+        self._pid = None
+        self._flags = self._pix = None
+
+    @property
+    def nbytes(self) -> int:
+        w, h = self.size_wh
+        return self.offset + self.n * V * h * w * 3
+
+    @staticmethod
+    def file_for(cache_dir: Path, size_wh: tuple[int, int]) -> Path:
+        return Path(cache_dir) / f"images-chw-{size_wh[0]}x{size_wh[1]}.u8"
+
+    def create(self) -> None:
+        """Create the (sparse) file atomically if it is not there."""
+        if self.path.exists() and self.path.stat().st_size == self.nbytes:
+            return
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
+        try:
+            os.ftruncate(fd, self.nbytes)
+            os.close(fd)
+            os.replace(tmp, self.path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    def _open(self) -> None:
+        if self._pid != os.getpid():
+            w, h = self.size_wh
+            self._flags = np.memmap(self.path, np.uint8, "r+", 0, (self.n,))
+            self._pix = np.memmap(self.path, np.uint8, "r+", self.offset, (self.n, V, 3, h, w))
+            self._pid = os.getpid()
+
+    def get(self, i: int, load) -> np.ndarray:
+        """RGB views ``[V, 3, H, W]`` uint8 of sample ``i``; ``load()`` decodes them on a miss."""
+        self._open()
+        if self._flags[i]:
+            return np.array(self._pix[i])
+        views = load()
+        self._pix[i] = views
+        self._flags[i] = 1
+        return views
+
+    def __getstate__(self):
+        return {"path": self.path, "n": self.n, "size_wh": self.size_wh}
+
+    def __setstate__(self, state):
+        self.__init__(state["path"], state["n"], state["size_wh"])
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+class NuScenesDataset(Dataset):
+    """Samples of one split as schema dicts without the batch dimension (see :func:`collate`)."""
+
+    def __init__(self, cache: Cache, indices: np.ndarray, dataroot: str | Path,
+                 image_size: tuple[int, int] = (640, 384), mean=IMAGENET_MEAN, std=IMAGENET_STD,
+                 augment: bool = False, num_past_frames: int = 0, max_agents: int | None = None,
+                 image_store: ImageStore | None = None):
+        self.cache, self.indices, self.dataroot = cache, np.asarray(indices, np.int64), Path(dataroot)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        mean = torch.tensor(mean, dtype=torch.float64).view(1, 3, 1, 1)
+        std = torch.tensor(std, dtype=torch.float64).view(1, 3, 1, 1)
+        self.scale, self.shift = (1.0 / (255.0 * std)).float(), (mean / std).float()
+        self.num_past_frames, self.max_agents, self.store = int(num_past_frames), max_agents, image_store
+        self.jitter = None
+        if augment:
+            from torchvision.transforms import v2
+
+            self.jitter = v2.ColorJitter(brightness=0.3, contrast=0.3, saturation=0.3, hue=0.05)
+        self.agent_group = np.array([agent_group(c) for c in cache.meta["categories"]] or [0], np.int64)
+        a = cache.arrays
+        w, h = self.image_size
+        scale = np.ones((len(cache), V, 4), np.float64)
+        scale[:, :, 0] = w / a["img_size"][:, :, 0]
+        scale[:, :, 1] = h / a["img_size"][:, :, 1]
+        self.lidar2img = (scale[..., None] * a["lidar2img"]).astype(np.float32)  # [N, V, 4, 4]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _views_u8(self, i: int) -> np.ndarray:
+        def load():
+            views = [read_image(self.dataroot / p, self.image_size) for p in self.cache.meta["cam_paths"][i]]
+            return np.ascontiguousarray(np.stack(views).transpose(0, 3, 1, 2))
+
+        return self.store.get(i, load) if self.store is not None else load()
+
+    def images(self, i: int) -> torch.Tensor:
+        """``[V, 3, H, W]`` float32 normalised views of cache sample ``i``."""
+        x = torch.from_numpy(self._views_u8(i)).float()
+        if self.jitter is not None:
+            x = torch.stack([self.jitter(v) for v in x.div_(255.0)]).mul_(255.0)
+        return x.mul_(self.scale).sub_(self.shift)  # (x / 255 - mean) / std, contiguous and in place
+
+    def past_indices(self, i: int) -> list[int]:
+        """Cache indices of T-1..T-P (the earliest available repeats at a scene start)."""
+        prev, out, j = self.cache.arrays["prev_idx"], [], i
+        for _ in range(self.num_past_frames):
+            j = int(prev[j]) if prev[j] >= 0 else j
+            out.append(j)
+        return out
+
+    def agents(self, i: int) -> dict[str, torch.Tensor]:
+        c = self.cache
+        boxes = c.rows("agent_boxes", i)
+        order = np.arange(len(boxes))
+        if self.max_agents is not None and len(boxes) > self.max_agents:
+            order = np.argsort(np.hypot(boxes[:, 0], boxes[:, 1]), kind="stable")[: self.max_agents]
+        boxes = boxes[order]
+        cls = self.agent_group[c.rows("agent_category", i)[order]] if len(order) else np.zeros(0, np.int64)
+        pts = c.rows("agent_num_pts", i)[order]
+        evalm = (np.isin(cls, (AGENT_VEHICLE, AGENT_HUMAN)) & (pts > 0) & (np.abs(boxes[:, 0]) <= EVAL_RANGE_X)
+                 & (np.abs(boxes[:, 1]) <= EVAL_RANGE_Y))
+        return {
+            "agent_boxes": torch.from_numpy(np.ascontiguousarray(boxes, np.float32)),
+            "agent_fut_boxes": torch.from_numpy(np.ascontiguousarray(c.rows("agent_fut_boxes", i)[order])),
+            "agent_fut_masks": torch.from_numpy(np.ascontiguousarray(c.rows("agent_fut_masks", i)[order])),
+            "agent_cls": torch.from_numpy(cls.astype(np.int64)),
+            "agent_num_pts": torch.from_numpy(pts.astype(np.int64)),
+            "agent_eval_mask": torch.from_numpy(evalm),
+        }
+
+    def __getitem__(self, k: int) -> dict:
+        i = int(self.indices[k])
+        a, meta = self.cache.arrays, self.cache.meta
+        j = int(a["prev3_idx"][i])
+        out = {
+            "img": self.images(i),
+            "img_prev": self.images(j),
+            "lidar2img": torch.from_numpy(self.lidar2img[i]),
+            "lidar2img_prev": torch.from_numpy(self.lidar2img[j]),
+            "has_prev": torch.tensor(bool(a["has_prev"][i])),
+            "ego_fut_trajs": torch.from_numpy(a["ego_fut_trajs"][i]),
+            "ego_fut_masks": torch.from_numpy(a["ego_fut_masks"][i]),
+            "fut_valid_flag": torch.tensor(bool(a["fut_valid"][i])),
+            "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(int(a["cmd"][i])), 3).float(),
+            "ego_his_trajs": torch.from_numpy(a["ego_his_trajs"][i]),
+            "ego_fut_trajs_prev": torch.from_numpy(a["ego_fut_trajs"][j]),
+            "ego_fut_cmd_prev": torch.nn.functional.one_hot(torch.tensor(int(a["cmd"][j])), 3).float(),
+            "drivable_bev": torch.from_numpy(self.cache.drivable_bev(i)),
+            "token": meta["tokens"][i],
+            "scene": meta["scenes"][int(a["scene_idx"][i])],
+            "location": meta["scene_locations"][int(a["scene_idx"][i])],
+        }
+        if self.num_past_frames > 0:
+            out["img_past"] = torch.stack([self.images(p) for p in self.past_indices(i)])
+        out.update(self.agents(i))
+        return out
+
+
+AGENT_KEYS = ("agent_boxes", "agent_fut_boxes", "agent_fut_masks", "agent_cls", "agent_num_pts", "agent_eval_mask")
+STRING_KEYS = ("token", "scene", "location")
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack samples into a schema batch; agents padded to ``A = max(1, most agents)`` with ``agent_valid``."""
+    batch = {}
+    for key in samples[0]:
+        if key in STRING_KEYS:
+            batch[key] = [s[key] for s in samples]
+        elif key not in AGENT_KEYS:
+            batch[key] = torch.stack([s[key] for s in samples])
+    b, a = len(samples), max(1, max(len(s["agent_boxes"]) for s in samples))
+    shapes = {"agent_boxes": (5,), "agent_fut_boxes": (N_FUTURE, 5), "agent_fut_masks": (N_FUTURE,),
+              "agent_cls": (), "agent_num_pts": (), "agent_eval_mask": ()}
+    for key, tail in shapes.items():
+        out = torch.zeros((b, a) + tail, dtype=samples[0][key].dtype)
+        for n, s in enumerate(samples):
+            out[n, : len(s[key])] = s[key]
+        batch[key] = out
+    valid = torch.zeros(b, a, dtype=torch.bool)
+    for n, s in enumerate(samples):
+        valid[n, : len(s["agent_boxes"])] = True
+    batch["agent_valid"] = valid
+    return batch
+
+
+def check_batch(batch: dict, num_past_frames: int | None = None) -> None:
+    """Raise ValueError naming the first key whose presence, shape or dtype breaks :mod:`.schema`."""
+    if "img" not in batch:
+        raise ValueError("batch: missing key 'img'")
+    b, v, _, h, w = batch["img"].shape
+    a = batch["agent_boxes"].shape[1] if "agent_boxes" in batch else 1
+    n = N_FUTURE
+    spec = {
+        "img": ((b, V, 3, h, w), torch.float32), "img_prev": ((b, V, 3, h, w), torch.float32),
+        "lidar2img": ((b, V, 4, 4), torch.float32), "lidar2img_prev": ((b, V, 4, 4), torch.float32),
+        "has_prev": ((b,), torch.bool), "ego_fut_trajs": ((b, n, 2), torch.float32),
+        "ego_fut_masks": ((b, n), torch.float32), "fut_valid_flag": ((b,), torch.bool),
+        "ego_fut_cmd": ((b, 3), torch.float32), "ego_his_trajs": ((b, N_HISTORY, 2), torch.float32),
+        "ego_fut_trajs_prev": ((b, n, 2), torch.float32), "ego_fut_cmd_prev": ((b, 3), torch.float32),
+        "agent_boxes": ((b, a, 5), torch.float32), "agent_fut_boxes": ((b, a, n, 5), torch.float32),
+        "agent_fut_masks": ((b, a, n), torch.float32), "agent_valid": ((b, a), torch.bool),
+        "agent_cls": ((b, a), torch.int64), "agent_num_pts": ((b, a), torch.int64),
+        "agent_eval_mask": ((b, a), torch.bool), "drivable_bev": ((b, BEV_SIZE, BEV_SIZE), torch.bool),
+    }
+    p = num_past_frames if num_past_frames is not None else (batch["img_past"].shape[1] if "img_past" in batch
+                                                              else 0)
+    if p > 0:
+        spec["img_past"] = ((b, p, V, 3, h, w), torch.float32)
+    if v != V:
+        raise ValueError(f"batch['img']: {v} views, expected {V}")
+    expected = set(spec) | set(STRING_KEYS)
+    extra = set(batch) - expected
+    if extra:
+        raise ValueError(f"batch: unexpected keys {sorted(extra)}")
+    for key, (shape, dtype) in spec.items():
+        if key not in batch:
+            raise ValueError(f"batch: missing key {key!r}")
+        t = batch[key]
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != dtype:
+            got = (tuple(t.shape), t.dtype) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise ValueError(f"batch[{key!r}]: got {got}, expected {shape} {dtype}")
+    if a < 1:
+        raise ValueError("batch['agent_boxes']: needs at least 1 agent slot")
+    for key in STRING_KEYS:
+        if key not in batch:
+            raise ValueError(f"batch: missing key {key!r}")
+        if not isinstance(batch[key], list) or len(batch[key]) != b or not all(isinstance(s, str) for s in batch[key]):
+            raise ValueError(f"batch[{key!r}]: expected a list of {b} str")
+
+
+# ----------------------------------------------------------------------------- datamodule
+
+
+class NuScenesDataModule(L.LightningDataModule):
+    """nuScenes-format data (real or synthetic) as schema batches.
+
+    Args:
+        dataroot: nuScenes dataroot (``<dataroot>/<version>/*.json``).
+        version: table folder (``v1.0-mini``, ``v1.0-trainval``, ``v1.0-synth``).
+        cache_dir: parent of the prepared caches; default ``<dataroot>/cache``.
+        train_split, val_split, test_split: split names: official nuScenes
+            ones (``create_splits_scenes``) or keys of ``<version>/splits.json``.
+        predict_split: split of ``predict_dataloader`` (default: test_split, no token file).
+        train_cities, val_cities, test_cities: keep scenes whose location
+            equals or starts with an entry (``["singapore"]``, ``["boston-seaport"]``).
+        token_file, val_token_file: restrict test / val to the listed sample tokens.
+        image_size: ``(W, H)`` of the resized views.
+        normalize_mean, normalize_std: per-channel, 0-1 scale.
+        augment: photometric train-time augmentation.
+        num_past_frames: ``P`` of the temporal variant (adds ``img_past``).
+        batch_size, num_workers: DataLoader settings (val/test use the same).
+        synthesize, synth_preset, synth_seed: build the synthetic world when
+            ``<dataroot>/<version>`` is missing.
+        image_cache, image_cache_max_gb: the shared resized-image memmap.
+        max_agents: keep the nearest ``max_agents`` agents per sample.
+        seed: train shuffling seed.
+        prepare_workers: processes of the cache build (None: automatic).
+    """
+
+    def __init__(self, dataroot: str = "data/synth-demo", version: str = "v1.0-synth",
+                 cache_dir: str | None = None, train_split: str = "train", val_split: str = "val",
+                 test_split: str = "val", predict_split: str | None = None,
+                 train_cities: list[str] | None = None, val_cities: list[str] | None = None,
+                 test_cities: list[str] | None = None, token_file: str | None = None,
+                 val_token_file: str | None = None, image_size: tuple[int, int] = (640, 384),
+                 normalize_mean: tuple[float, float, float] = IMAGENET_MEAN,
+                 normalize_std: tuple[float, float, float] = IMAGENET_STD, augment: bool = False,
+                 num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
+                 synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
+                 image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
+                 seed: int = 0, prepare_workers: int | None = None):
+        super().__init__()
+        self.save_hyperparameters()
+        if len(image_size) != 2 or min(image_size) < 1:
+            raise DataError(f"--data.image_size must be (W, H) positive, got {image_size}")
+        if num_past_frames < 0:
+            raise DataError(f"--data.num_past_frames must be >= 0, got {num_past_frames}")
+        if max_agents is not None and max_agents < 1:
+            raise DataError(f"--data.max_agents must be >= 1 or null, got {max_agents}")
+        self.dataroot, self.version = Path(dataroot), version
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else self.dataroot / "cache"
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.cache: Cache | None = None
+        self._splits: dict[str, list[str]] | None = None
+        self._datasets: dict[str, NuScenesDataset] = {}
+
+    # -- preparation
+    def prepare_data(self) -> None:
+        """Synthesize if asked and needed, build the cache and the image-cache file (rank 0)."""
+        hp = self.hparams
+        if not (self.dataroot / self.version).is_dir() and hp.synthesize:
+            from .synth import synthesize
+
+            synthesize(str(self.dataroot), preset=hp.synth_preset, seed=hp.synth_seed, version=self.version)
+        path = prepare(self.dataroot, self.version, self.cache_dir, num_workers=hp.prepare_workers)
+        store = self._image_store(path)
+        if store is not None:
+            store.create()
+
+    def _image_store(self, path: Path) -> ImageStore | None:
+        if not self.hparams.image_cache:
+            return None
+        with open(path / "meta.json") as fh:
+            n = len(json.load(fh)["tokens"])
+        store = ImageStore(ImageStore.file_for(path, self.image_size), n, self.image_size)
+        if store.nbytes > self.hparams.image_cache_max_gb * 2**30:
+            log.warning("image cache of %.1f GB exceeds image_cache_max_gb=%.1f: decoding images on the fly",
+                        store.nbytes / 2**30, self.hparams.image_cache_max_gb)
+            return None
+        return store
+
+    def _load(self) -> Cache:
+        if self.cache is None:
+            validate_dataroot(self.dataroot, self.version)
+            path = cache_path(self.dataroot, self.version, self.cache_dir)
+            if not (path / "settings.json").exists() or (
+                    self.hparams.image_cache and self._image_store(path) is not None
+                    and not ImageStore.file_for(path, self.image_size).exists()):
+                self.prepare_data()
+            self.cache = load_cache(path, expected_settings(self.dataroot, self.version))
+            self._splits = available_splits(self.dataroot, self.version)
+        return self.cache
+
+    # -- datasets
+    def indices(self, which: str) -> np.ndarray:
+        """Cache indices of ``which`` in {train, val, test, predict}."""
+        hp = self.hparams
+        cache = self._load()
+        split, cities, tokens = {
+            "train": (hp.train_split, hp.train_cities, None),
+            "val": (hp.val_split, hp.val_cities, hp.val_token_file),
+            "test": (hp.test_split, hp.test_cities, hp.token_file),
+            "predict": (hp.predict_split or hp.test_split, hp.test_cities, None),
+        }[which]
+        return select_indices(cache, self._splits, split, cities, tokens, option=f"--data.{which}_split")
+
+    def dataset(self, which: str) -> NuScenesDataset:
+        """The dataset of ``which`` in {train, val, test, predict} (built on first use)."""
+        if which not in self._datasets:
+            hp = self.hparams
+            cache = self._load()
+            self._datasets[which] = NuScenesDataset(
+                cache, self.indices(which), self.dataroot, self.image_size, hp.normalize_mean, hp.normalize_std,
+                augment=hp.augment and which == "train", num_past_frames=hp.num_past_frames,
+                max_agents=hp.max_agents, image_store=self._image_store(cache.path))
+        return self._datasets[which]
+
+    def train_dataset(self) -> NuScenesDataset:
+        return self.dataset("train")
+
+    def val_dataset(self) -> NuScenesDataset:
+        return self.dataset("val")
+
+    def test_dataset(self) -> NuScenesDataset:
+        return self.dataset("test")
+
+    def setup(self, stage: str | None = None) -> None:
+        """Load the cache and build the datasets of ``stage`` (fit / validate / test / predict / None)."""
+        names = {"fit": ["train", "val"], "validate": ["val"], "test": ["test"], "predict": ["predict"],
+                 None: ["train", "val", "test"]}[stage]
+        for name in names:
+            self.dataset(name)
+
+    # -- loaders
+    def _loader(self, which: str, shuffle: bool) -> DataLoader:
+        hp = self.hparams
+        gen = torch.Generator().manual_seed(hp.seed) if shuffle else None
+        return DataLoader(self.dataset(which), batch_size=hp.batch_size, shuffle=shuffle, generator=gen,
+                          num_workers=hp.num_workers, collate_fn=collate, persistent_workers=hp.num_workers > 0,
+                          drop_last=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("predict", shuffle=False)
+
+    # -- statistics
+    def mean_trajectory_per_command(self) -> torch.Tensor:
+        """``[3, 6, 2]`` mean expert displacements per command (right, left, straight) over the
+        train split's fut_valid samples; a command without samples gets the overall mean."""
+        a = self._load().arrays
+        idx = self.indices("train")
+        idx = idx[a["fut_valid"][idx]]
+        if len(idx) == 0:
+            raise DataError(f"--data.train_split {self.hparams.train_split!r} has no fut_valid samples")
+        trajs, cmds = a["ego_fut_trajs"][idx].astype(np.float64), a["cmd"][idx]
+        overall = trajs.mean(0)
+        out = np.stack([trajs[cmds == c].mean(0) if (cmds == c).any() else overall for c in range(3)])
+        return torch.from_numpy(out.astype(np.float32))

@@ -1,0 +1,10 @@
+"""Synthetic driving world written in the genuine nuScenes on-disk format.
+
+``synthesize(out, preset="demo")`` generates a dataset that ``NuScenes(version, out)`` and
+``NuScenesMap(out, location)`` load; :class:`NuScenesWriter` writes hand-built worlds.
+"""
+
+from coirl.datamodules.synth.generate import PRESETS, plan_scenes, synthesize
+from coirl.datamodules.synth.writer import MapBuilder, NuScenesWriter, write_map_expansion
+
+__all__ = ["PRESETS", "MapBuilder", "NuScenesWriter", "plan_scenes", "synthesize", "write_map_expansion"]

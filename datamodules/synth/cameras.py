@@ -1,0 +1,318 @@
+"""Camera rig (nuScenes-like calibration) and the numpy renderer.
+
+Rendering of one camera image:
+  1. ground: every pixel ray below the horizon meets z = 0 at a point whose
+     ego-frame position is fixed for the rig (flat world, flat ego), so per
+     frame only a 2D rigid transform and a lookup in the scene's BEV colour
+     raster (:class:`BevRaster`) are needed; far ground fades into haze;
+  2. sky: a vertical gradient above the horizon;
+  3. agents: shaded cuboids, faces clipped at the near plane and filled with
+     ``cv2.fillConvexPoly`` in painter's order (farthest first).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pyquaternion import Quaternion
+
+from coirl.datamodules.synth.world import World, _polys
+
+# nuScenes-like mounting (translation in the ego frame, yaw of the optical axis) and
+# intrinsics at 1600 x 900 (fx, cx, cy).
+CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, tuple[float, float, float]]] = {
+    "CAM_FRONT": ((1.70, 0.016, 1.51), 0.0, (1266.4, 816.3, 491.5)),
+    "CAM_FRONT_RIGHT": ((1.55, -0.493, 1.50), math.radians(-55.0), (1260.8, 807.9, 495.3)),
+    "CAM_FRONT_LEFT": ((1.52, 0.495, 1.51), math.radians(55.0), (1272.6, 826.6, 479.8)),
+    "CAM_BACK": ((0.028, 0.0035, 1.58), math.pi, (809.2, 829.2, 481.8)),
+    "CAM_BACK_LEFT": ((1.036, 0.485, 1.59), math.radians(110.0), (1256.7, 817.8, 451.9)),
+    "CAM_BACK_RIGHT": ((1.015, -0.480, 1.56), math.radians(-110.0), (1259.5, 807.3, 501.2)),
+}
+# LIDAR_TOP: x right, y forward, z up in its own frame; sensor -> ego is a -90 deg yaw.
+LIDAR_TRANSLATION = (0.943713, 0.0, 1.84023)
+LIDAR_ROTATION = Quaternion(axis=[0, 0, 1], angle=-math.pi / 2)
+EGO_BOX_OFFSET = LIDAR_TRANSLATION[0] + 0.5  # ego box centre ahead of the ego-frame origin (m)
+
+CLASS_COLOURS: dict[str, tuple[int, int, int]] = {  # BGR
+    "vehicle.car": (50, 50, 210),
+    "vehicle.truck": (40, 150, 235),
+    "vehicle.bus.rigid": (200, 150, 40),
+    "vehicle.bicycle": (200, 60, 200),
+    "human.pedestrian.adult": (60, 200, 60),
+    "human.pedestrian.child": (120, 230, 90),
+    "movable_object.barrier": (30, 200, 240),
+    "movable_object.trafficcone": (0, 110, 255),
+}
+FACE_SHADE = (0.95, 0.7, 0.55, 0.8, 1.15, 0.4)  # +x, -x, +y, -y, top, bottom
+
+
+@dataclass
+class Camera:
+    """One camera: sensor->ego rotation [3, 3], translation [3], intrinsic K [3, 3], image size."""
+
+    channel: str
+    R: np.ndarray
+    t: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def rotation_wxyz(self) -> list[float]:
+        return list(Quaternion(matrix=self.R).elements)
+
+
+def camera_rig(image_size: tuple[int, int]) -> dict[str, Camera]:
+    """The 6 cameras for images of ``image_size = (width, height)``; intrinsics scaled from 1600 x 900."""
+    W, H = image_size
+    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # cam (x r, y d, z f) -> ego
+    rig = {}
+    for ch, (t, yaw, (f, cx, cy)) in CAMERA_MOUNTS.items():
+        Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+        sx, sy = W / 1600.0, H / 900.0
+        K = np.array([[f * sx, 0, cx * sx], [0, f * sx, cy * sy], [0, 0, 1.0]])
+        R = Quaternion(matrix=Rz @ base).rotation_matrix
+        rig[ch] = Camera(ch, R, np.array(t, float), K, W, H)
+    return rig
+
+
+class BevRaster:
+    """The scene's ground colours, BGR uint8 [rows, cols, 3] at ``res`` m per cell."""
+
+    def __init__(self, world: World, rng: np.random.Generator, res: float = 0.2, margin: float = 60.0):
+        st = world.style
+        x0, y0, x1, y1 = world.drivable.bounds
+        self.x0, self.y1 = x0 - margin, y1 + margin
+        self.res = res
+        cols = int((x1 - x0 + 2 * margin) / res) + 1
+        rows = int((y1 - y0 + 2 * margin) / res) + 1
+        img = np.empty((rows, cols, 3), np.uint8)
+        img[:] = st.offroad
+        self.img = img
+        self._fill(world.drivable.buffer(st.walk_width, join_style=2), st.sidewalk)
+        self._fill(world.drivable, st.asphalt)
+        for p in world.parking_polys:
+            self._fill(p, tuple(int(c * 0.9) for c in st.asphalt))
+        for xy in world.edge_lines:
+            self._line(xy, st.marking, 0.15)
+        for xy in world.lane_dividers:
+            self._line(xy, st.marking, 0.15, dash=(3.0, 6.0))
+        for xy in world.road_dividers:
+            if st.double_centre:
+                nrm = _normals(xy)
+                self._line(xy + 0.18 * nrm, st.centre_line, 0.12)
+                self._line(xy - 0.18 * nrm, st.centre_line, 0.12)
+            else:
+                self._line(xy, st.centre_line, 0.15)
+        for p in world.stop_lines:
+            self._fill(p, st.marking)
+        for arm, p in zip(world.arms.values(), world.crossings):
+            self._zebra(arm, world, st.crossing)
+        noise = rng.normal(0.0, 5.0, size=(rows, cols, 1)).astype(np.int16)
+        self.img = np.clip(self.img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+    def to_px(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, float)
+        return np.stack([(xy[..., 0] - self.x0) / self.res, (self.y1 - xy[..., 1]) / self.res], axis=-1)
+
+    def _fill(self, geom, colour) -> None:
+        for poly in _polys(geom, 0.0):
+            ext = np.round(self.to_px(np.asarray(poly.exterior.coords)) * 4).astype(np.int32)
+            cv2.fillPoly(self.img, [ext], colour, lineType=cv2.LINE_8, shift=2)
+
+    def _line(self, xy, colour, width: float, dash: tuple[float, float] | None = None) -> None:
+        xy = np.asarray(xy, float)
+        if len(xy) < 2:
+            return
+        thick = max(int(round(width / self.res)), 1)
+        if dash is None:
+            segs = [xy]
+        else:
+            s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            on = (s % (dash[0] + dash[1])) < dash[0]
+            segs, cur = [], []
+            for p, o in zip(xy, on):
+                if o:
+                    cur.append(p)
+                elif cur:
+                    segs.append(np.asarray(cur))
+                    cur = []
+            if cur:
+                segs.append(np.asarray(cur))
+        pts = [np.round(self.to_px(sg) * 4).astype(np.int32) for sg in segs if len(sg) >= 2]
+        cv2.polylines(self.img, pts, False, colour, thick, lineType=cv2.LINE_8, shift=2)
+
+    def _zebra(self, arm, world: World, colour) -> None:
+        W = world.width
+        for off in np.arange(-W / 2 + 0.4, W / 2 - 0.2, 1.0):
+            a = arm.centre.offset(off).xy
+            x, y, yaw = arm.centre.pose(np.array([1.0, 4.0]))
+            n = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
+            p0 = np.stack([x, y], 1) + n * off
+            p1 = p0 + n * 0.5
+            quad = np.stack([p0[0], p0[1], p1[1], p1[0]])
+            del a
+            cv2.fillConvexPoly(self.img, np.round(self.to_px(quad) * 4).astype(np.int32), colour, shift=2)
+
+    def lookup(self, xy: np.ndarray) -> np.ndarray:
+        """Colours [..., 3] at global points ``xy`` [..., 2] (off-raster: last row/col clamp)."""
+        c = ((xy[..., 0] - self.x0) / self.res).astype(np.int64)
+        r = ((self.y1 - xy[..., 1]) / self.res).astype(np.int64)
+        np.clip(c, 0, self.img.shape[1] - 1, out=c)
+        np.clip(r, 0, self.img.shape[0] - 1, out=r)
+        return self.img[r, c]
+
+
+def _normals(xy: np.ndarray) -> np.ndarray:
+    g = np.gradient(xy, axis=0)
+    g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+    return np.stack([-g[:, 1], g[:, 0]], axis=1)
+
+
+class Renderer:
+    """Precomputed per-camera rays for a rig; :meth:`render` draws one frame."""
+
+    MAX_T = 250.0
+
+    def __init__(self, rig: dict[str, Camera], sky_top, sky_horizon, haze):
+        self.rig = rig
+        self.cache = {}
+        for ch, cam in rig.items():
+            u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+            rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T
+            d = rays @ cam.R.T  # ego frame
+            dz = d[..., 2]
+            ground = dz < -1e-4
+            t = np.where(ground, -cam.t[2] / np.where(ground, dz, -1.0), np.inf)
+            ground &= t < self.MAX_T
+            hit = cam.t[None, None, :2] + d[..., :2] * t[..., None]
+            elev = np.arctan2(dz, np.linalg.norm(d[..., :2], axis=-1))
+            a = np.clip(elev / 0.5, 0, 1)[..., None]
+            sky = (np.asarray(sky_horizon, float) * (1 - a) + np.asarray(sky_top, float) * a)
+            haze_w = np.clip((t - 40.0) / (self.MAX_T - 40.0), 0, 1)[..., None] * 0.8
+            self.cache[ch] = (ground, hit[ground], sky.astype(np.uint8), haze_w[ground], np.asarray(haze, float))
+
+    def render(self, raster: BevRaster, ego_xy, ego_yaw: float, boxes: list[dict]) -> dict[str, np.ndarray]:
+        """Images [H, W, 3] BGR per channel.
+
+        Args:
+            ego_xy, ego_yaw: global pose of the ego frame origin.
+            boxes: dicts with ``x, y, yaw, length, width, height, colour`` (global, z from 0).
+        """
+        c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+        Rg = np.array([[c, -s], [s, c]])
+        out = {}
+        for ch, cam in self.rig.items():
+            ground, hit, sky, haze_w, haze = self.cache[ch]
+            img = sky.copy()
+            g = hit @ Rg.T + np.asarray(ego_xy, float)
+            col = raster.lookup(g).astype(np.float32)
+            img[ground] = (col * (1 - haze_w) + haze * haze_w).astype(np.uint8)
+            self._draw_boxes(img, cam, ego_xy, ego_yaw, boxes)
+            out[ch] = img
+        return out
+
+    @staticmethod
+    def _draw_boxes(img, cam: Camera, ego_xy, ego_yaw: float, boxes: list[dict]) -> None:
+        """Shaded cuboids, farthest first; only camera-facing faces are filled."""
+        if not boxes:
+            return
+        c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+        cam_g = np.array([ego_xy[0] + c * cam.t[0] - s * cam.t[1], ego_xy[1] + s * cam.t[0] + c * cam.t[1],
+                          cam.t[2]])
+        corners = np.stack([cuboid_corners(b) for b in boxes])  # [B, 8, 3]
+        Rge = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+        pe = (corners - np.array([ego_xy[0], ego_xy[1], 0.0])) @ Rge.T
+        pc = (pe - cam.t) @ cam.R  # [B, 8, 3] camera frame
+        zmax = pc[..., 2].max(1)
+        zsafe = np.maximum(pc[..., 2], 0.2)
+        uv = pc[..., :2] * (cam.K[0, 0] / zsafe)[..., None] + cam.K[:2, 2]
+        all_front = (pc[..., 2] > 0.2).all(1)
+        outside = all_front & ((uv[..., 0].max(1) < 0) | (uv[..., 0].min(1) > cam.width)
+                               | (uv[..., 1].max(1) < 0) | (uv[..., 1].min(1) > cam.height))
+        keep = np.nonzero((zmax > 0.2) & ~outside)[0]
+        if len(keep) == 0:
+            return
+        dist = np.linalg.norm(corners[keep].mean(1)[:, :2] - cam_g[:2], axis=1)
+        for i in keep[np.argsort(-dist)]:
+            b = boxes[i]
+            cy_, sy_ = math.cos(b["yaw"]), math.sin(b["yaw"])
+            rel = cam_g - np.array([b["x"], b["y"], b["height"] / 2])
+            du, dv = cy_ * rel[0] + sy_ * rel[1], -sy_ * rel[0] + cy_ * rel[1]
+            vis = (du > b["length"] / 2, du < -b["length"] / 2, dv > b["width"] / 2, dv < -b["width"] / 2,
+                   rel[2] > b["height"] / 2, rel[2] < -b["height"] / 2)
+            for idx, shade, v in zip(FACES, FACE_SHADE, vis):
+                if not v:
+                    continue
+                face = pc[i, list(idx)]
+                if (face[:, 2] < 0.2).any():
+                    face = _clip_near(face, 0.2)
+                    if len(face) < 3:
+                        continue
+                f_uv = face[:, :2] / face[:, 2:3] * cam.K[0, 0] + cam.K[:2, 2]
+                f_uv = np.clip(f_uv, -4 * cam.width, 5 * cam.width)
+                colour = tuple(int(min(255, ch * shade)) for ch in b["colour"])
+                cv2.fillConvexPoly(img, np.round(f_uv * 4).astype(np.int32), colour, lineType=cv2.LINE_AA, shift=2)
+
+
+# corner order: bottom (0..3) then top (4..7), each CCW from (+l, +w)
+FACES = ((0, 3, 7, 4), (1, 2, 6, 5), (0, 1, 5, 4), (3, 2, 6, 7), (4, 5, 6, 7), (0, 1, 2, 3))
+
+
+def cuboid_corners(b: dict) -> np.ndarray:
+    """8 global corners [8, 3] of a box dict (bottom at z = 0)."""
+    c, s = math.cos(b["yaw"]), math.sin(b["yaw"])
+    hl, hw = b["length"] / 2, b["width"] / 2
+    u = np.array([1, -1, -1, 1]) * hl
+    v = np.array([1, 1, -1, -1]) * hw
+    x = b["x"] + c * u - s * v
+    y = b["y"] + s * u + c * v
+    z0 = np.zeros(4)
+    return np.concatenate([np.stack([x, y, z0], 1), np.stack([x, y, z0 + b["height"]], 1)])
+
+
+def _clip_near(poly: np.ndarray, z_near: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a 3D polygon [K, 3] to z >= z_near."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[2] >= z_near, b[2] >= z_near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (z_near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.asarray(out)
+
+
+def project_box(b: dict, cam: Camera, ego_xy, ego_yaw: float) -> tuple[float, float, float, float] | None:
+    """Pixel bbox (u0, v0, u1, v1) of a box dict's corners in ``cam``, or None if behind."""
+    c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+    Rge = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+    pe = (cuboid_corners(b) - np.array([ego_xy[0], ego_xy[1], 0.0])) @ Rge.T
+    pc = (pe - cam.t) @ cam.R
+    if (pc[:, 2] < 0.2).any():
+        return None
+    uv = pc @ cam.K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    return float(uv[:, 0].min()), float(uv[:, 1].min()), float(uv[:, 0].max()), float(uv[:, 1].max())
+
+
+def render_frame(world: World, image_size: tuple[int, int], ego_xy, ego_yaw: float, boxes: list[dict],
+                 seed: int = 0, raster: BevRaster | None = None) -> dict[str, np.ndarray]:
+    """Render the 6 camera images [H, W, 3] (BGR uint8) of a world state.
+
+    Args:
+        world: the scene's road network (ground colours).
+        image_size: (width, height).
+        ego_xy, ego_yaw: global pose of the ego-frame origin (rear axle, on the ground).
+        boxes: agent dicts ``x, y, yaw, length, width, height, colour`` (global; bottom at z = 0).
+    """
+    raster = raster if raster is not None else BevRaster(world, np.random.default_rng(seed))
+    st = world.style
+    return Renderer(camera_rig(image_size), st.sky_top, st.sky_horizon, st.sky_horizon).render(
+        raster, ego_xy, ego_yaw, boxes)

@@ -1,0 +1,32 @@
+"""Shared fixtures: one tiny synthetic world (8 scenes, 2 per city, 10 keyframes) per session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYTHONHASHSEED", "0")
+REPO = Path(__file__).resolve().parents[1]
+TINY_YAML = str(REPO / "tests" / "configs" / "tiny.yaml")
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """A prepared tiny world: ``<root>/v1.0-synth`` and its cache under ``<root>/cache``."""
+    from coirl.datamodules import NuScenesDataModule
+    from coirl.datamodules.synth import synthesize
+
+    root = tmp_path_factory.mktemp("tiny_world") / "world"
+    synthesize(root, preset="demo", seed=0, scenes=8, keyframes=10, image_size=(64, 36), workers=2, val_fraction=0.5)
+    NuScenesDataModule(dataroot=str(root), image_size=(64, 36)).prepare_data()
+    return root
+
+
+def cli_args(world: Path, *configs: str, extra: tuple[str, ...] = ()) -> list[str]:
+    """``coirl fit`` arguments: the configs, the tiny overlay, the tiny world."""
+    args: list[str] = []
+    for c in configs:
+        args += ["--config", str(REPO / c)]
+    return [*args, "--config", TINY_YAML, "--data.dataroot", str(world), *extra]

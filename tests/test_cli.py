@@ -1,0 +1,99 @@
+"""The coirl command: config bases, one-line errors, checkpoint -> `coirl test` round trip."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from coirl.cli import UserError, config_bases, expand_configs, main
+from tests.conftest import REPO, TINY_YAML, cli_args
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("COIRL_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "coirl.cli", *args], capture_output=True, text=True, cwd=cwd, env=env,
+                          timeout=300)
+
+
+def test_config_bases_chain(tmp_path):
+    (tmp_path / "a.yaml").write_text("model:\n  beta: 1.0\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.yaml").write_text("# base: ../a.yaml\n# comment\nmodel:\n  beta: 2.0\n")
+    (tmp_path / "c.yaml").write_text("# base: sub/b.yaml\nmodel: {}\n")
+    chain = config_bases(str(tmp_path / "c.yaml"))
+    assert [Path(c).resolve() for c in chain] == [(tmp_path / n).resolve() for n in ("a.yaml", "sub/b.yaml", "c.yaml")]
+    assert expand_configs(["fit", "--config", str(tmp_path / "sub" / "b.yaml"), "--x", "1"])[1:5:2] == [
+        "--config", "--config"]
+    (tmp_path / "loop.yaml").write_text("# base: loop.yaml\n")
+    with pytest.raises(UserError, match="loops"):
+        config_bases(str(tmp_path / "loop.yaml"))
+
+
+def test_ablation_overlay_changes_only_its_keys():
+    chain = config_bases(str(REPO / "configs/ablations/beta_0.yaml"))
+    assert [Path(c).name for c in chain] == ["trainer.yaml", "model_paper.yaml", "data_paper.yaml", "coirl.yaml", "beta_0.yaml"]
+
+
+def _one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr[-2000:]
+    assert lines[0].startswith("coirl: error:")
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_unknown_config_key_is_one_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  no_such_option: 3\n")
+    _one_error_line(run_cli("fit", "--config", str(REPO / "configs/demo.yaml"), "--config", str(bad)), "no_such_option")
+
+
+def test_missing_checkpoint_is_one_line(tmp_path):
+    _one_error_line(run_cli("test", "--config", str(REPO / "configs/demo.yaml"), "--ckpt_path", str(tmp_path / "nope.ckpt")),
+                    "nope.ckpt")
+
+
+def test_empty_dataroot_is_one_line(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _one_error_line(run_cli("fit", "--config", str(REPO / "configs/demo.yaml"), "--data.dataroot", str(empty),
+                            "--data.synthesize", "false"), str(empty))
+
+
+def test_print_config(tmp_path):
+    proc = run_cli("fit", "--config", str(REPO / "configs/coirl.yaml"), "--print_config")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "beta: 0.005" in proc.stdout and "coirl.callbacks.Competition" in proc.stdout
+
+
+def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys):
+    fit = main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=(
+        "--trainer.fast_dev_run", "0", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
+        "--trainer.val_check_interval", "3", "--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "false",
+        "--trainer.logger.init_args.save_dir", str(tmp_path / "runs")))])
+    ckpt = Path(fit.trainer.checkpoint_callback.last_model_path)
+    assert ckpt.is_file() and fit.trainer.global_step == 3
+    weights = {k: v.clone() for k, v in fit.model.state_dict().items()}
+    out_json = tmp_path / "test.json"
+    test = main(["test", *cli_args(tiny_world, "configs/demo.yaml", extra=(
+        "--trainer.fast_dev_run", "0", "--ckpt_path", str(ckpt), "--model.test_output", str(out_json),
+        "--trainer.logger", "false"))])
+    for k, v in test.model.state_dict().items():
+        assert torch.equal(v, weights[k]), k
+    printed = capsys.readouterr().out
+    assert "IL actor" in printed and "RL actor" in printed and "baseline: constant velocity" in printed
+    doc = json.loads(out_json.read_text())
+    assert doc["format"] == "coirl-predictions/1"
+    assert set(doc["summary"]) == {"il", "rl", "const_vel", "mean_cmd"}
+    n_test = len(test.datamodule.test_dataset())
+    assert len(doc["actors"]["il"]) == n_test
+    rec = next(iter(doc["actors"]["il"].values()))
+    assert len(rec["plan"]) == 6 and len(rec["l2"]) == 6 and len(rec["col"]) == 6

@@ -1,0 +1,289 @@
+"""The synthetic world: nuScenes on-disk format, splits, commands, expert safety, cameras, determinism."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from nuscenes.map_expansion.map_api import NuScenesMap
+from nuscenes.nuscenes import NuScenes
+from pyquaternion import Quaternion
+from shapely.geometry import Polygon
+from shapely.ops import unary_union
+
+from coirl.datamodules.schema import CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT, command_from_future
+from coirl.datamodules.synth import NuScenesWriter, MapBuilder, PRESETS, synthesize, write_map_expansion
+from coirl.datamodules.synth.cameras import CLASS_COLOURS, render_frame
+from coirl.datamodules.synth.generate import plan_scenes
+from coirl.datamodules.synth.world import CITIES, build_world
+from coirl.datamodules.synth.writer import LOCATIONS, TABLES
+
+VERSION = "v1.0-synth"
+SIZE = (192, 112)
+
+
+@pytest.fixture(scope="module")
+def world_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth") / "world"
+    synthesize(root, preset="demo", seed=3, scenes=4, keyframes=24, image_size=SIZE, workers=2)
+    return root
+
+
+@pytest.fixture(scope="module")
+def nusc(world_root) -> NuScenes:
+    return NuScenes(VERSION, str(world_root), verbose=False)
+
+
+# ----------------------------------------------------------------------------- format
+
+REFS = {  # field -> table it points to
+    "category_token": "category", "instance_token": "instance", "sample_token": "sample",
+    "scene_token": "scene", "log_token": "log", "sensor_token": "sensor", "ego_pose_token": "ego_pose",
+    "calibrated_sensor_token": "calibrated_sensor", "visibility_token": "visibility",
+    "first_sample_token": "sample", "last_sample_token": "sample",
+    "first_annotation_token": "sample_annotation", "last_annotation_token": "sample_annotation",
+}
+
+
+def check_references(root: Path, version: str) -> int:
+    """Every *_token, token list and prev/next resolves; returns the number of references checked."""
+    tables = {t: json.load(open(root / version / f"{t}.json")) for t in TABLES}
+    tokens = {t: {r["token"] for r in recs} for t, recs in tables.items()}
+    for t, recs in tables.items():
+        assert len(tokens[t]) == len(recs), f"{t}: duplicate tokens"
+        assert all(len(r["token"]) == 32 or t == "visibility" for r in recs), t
+    n = 0
+    for t, recs in tables.items():
+        for r in recs:
+            for key, val in r.items():
+                if key in REFS:
+                    assert val in tokens[REFS[key]], f"{t}.{key} -> {val} unresolved"
+                    n += 1
+                elif key in ("prev", "next"):
+                    assert val == "" or val in tokens[t], f"{t}.{key} -> {val} unresolved"
+                    n += 1
+                elif key == "attribute_tokens":
+                    assert all(a in tokens["attribute"] for a in val)
+                    n += len(val)
+                elif key == "log_tokens":
+                    assert all(a in tokens["log"] for a in val)
+                    n += len(val)
+    covered = {lt for m in tables["map"] for lt in m["log_tokens"]}
+    assert covered == tokens["log"]
+    for m in tables["map"]:
+        assert (root / m["filename"]).exists()
+    return n
+
+
+def test_writer_tiny_world_loads(tmp_path):
+    w = NuScenesWriter(tmp_path, "v1.0-tiny", seed=1)
+    sens = w.add_default_sensors()
+    log = w.add_log("boston-seaport")
+    sc = w.add_scene("scene-0001", log, "tiny")
+    cs = {ch: w.add_calibrated_sensor(ch, [1, 0, 1.5], [1, 0, 0, 0], None if ch == "LIDAR_TOP" else np.eye(3))
+          for ch in sens}
+    inst = w.add_instance("vehicle.truck")
+    for k in range(3):
+        ts = 1_000_000 + 500_000 * k
+        smp = w.add_sample(sc, ts)
+        ep = w.add_ego_pose([k, 0, 0], [1, 0, 0, 0], ts)
+        for ch in sens:
+            w.add_sample_data(smp, ep, cs[ch], f"samples/{ch}/{k}.jpg", "jpg", 8, 8, ts)
+        w.add_annotation(smp, inst, [10 + k, 0, 1], [2.5, 8, 3], [1, 0, 0, 0], visibility="3",
+                         attribute_tokens=[w.attribute_token("vehicle.moving")])
+    w.write(splits={"train": ["scene-0001"]})
+    mb = MapBuilder("boston-seaport")
+    da = mb.add_polygon([[0, -5], [100, -5], [100, 5], [0, 5]])
+    mb.add_record("drivable_area", polygon_tokens=[da])
+    write_map_expansion(tmp_path, "boston-seaport", mb.layers)
+    n = NuScenes("v1.0-tiny", str(tmp_path), verbose=False)
+    assert n.scene[0]["nbr_samples"] == 3
+    assert n.instance[0]["nbr_annotations"] == 3
+    s1 = n.get("sample", n.scene[0]["first_sample_token"])
+    assert set(s1["data"]) == set(sens)
+    assert n.get("sample_annotation", s1["anns"][0])["category_name"] == "vehicle.truck"
+    nmap = NuScenesMap(str(tmp_path), "boston-seaport")
+    assert nmap.layers_on_point(50, 0)["drivable_area"] == nmap.drivable_area[0]["token"]
+    assert nmap.layers_on_point(50, 20)["drivable_area"] == ""
+    assert check_references(tmp_path, "v1.0-tiny") > 20
+    with pytest.raises(ValueError, match="category.name"):
+        w.add_instance("vehicle.spaceship")
+    with pytest.raises(ValueError, match="splits.json"):
+        w.write(splits={"train": ["scene-9999"]})
+
+
+def test_devkit_loads_world(world_root, nusc):
+    assert len(nusc.scene) == 4
+    assert {nusc.get("log", s["log_token"])["location"] for s in nusc.scene} == set(LOCATIONS)
+    for s in nusc.scene:
+        assert s["nbr_samples"] == 24
+        assert s["name"].startswith("scene-") and "route=" in s["description"] and "events=" in s["description"]
+        smp = nusc.get("sample", s["first_sample_token"])
+        ts = []
+        while True:
+            ts.append(smp["timestamp"])
+            assert len(smp["data"]) == 7
+            if not smp["next"]:
+                break
+            smp = nusc.get("sample", smp["next"])
+        assert np.all(np.diff(ts) == 500_000)
+    cams = [sd for sd in nusc.sample_data if sd["channel"] == "CAM_FRONT"]
+    assert all((world_root / sd["filename"]).exists() and sd["width"] == SIZE[0] for sd in cams)
+    cs = nusc.get("calibrated_sensor", cams[0]["calibrated_sensor_token"])
+    assert cs["camera_intrinsic"][0][0] == pytest.approx(1266.4 * SIZE[0] / 1600, rel=1e-6)
+    names = {c["name"] for c in nusc.category}
+    assert {"vehicle.car", "human.pedestrian.adult"} <= names
+    vis = {a["visibility_token"] for a in nusc.sample_annotation}
+    assert vis <= {"1", "2", "3", "4"} and len(vis) >= 2
+    pts = np.array([a["num_lidar_pts"] for a in nusc.sample_annotation])
+    assert (pts == 0).any() and (pts > 0).mean() > 0.3
+    assert check_references(world_root, VERSION) > 1000
+    for loc in LOCATIONS:
+        m = NuScenesMap(str(world_root), map_name=loc)
+        assert m.drivable_area and m.lane and m.ped_crossing and m.walkway and m.road_divider and m.stop_line
+        lane = m.lane[0]
+        assert lane["left_lane_divider_segments"] and lane["token"] in m.connectivity
+        assert m.get_arcline_path(lane["token"])
+        # dense line sampling: consecutive divider nodes at most ~1.5 m apart
+        nodes = [m.get("node", t) for t in m.road_divider[0]["node_tokens"]]
+        xy = np.array([[n["x"], n["y"]] for n in nodes])
+        assert np.linalg.norm(np.diff(xy, axis=0), axis=1).max() <= 1.6
+
+
+def test_splits_disjoint(world_root, nusc):
+    splits = json.load(open(world_root / VERSION / "splits.json"))
+    names = {s["name"] for s in nusc.scene}
+    assert set(splits["train"]) | set(splits["val"]) == names
+    assert not set(splits["train"]) & set(splits["val"])
+    assert splits["test"] == splits["val"] and splits["val"]
+    loc = {s["name"]: nusc.get("log", s["log_token"])["location"] for s in nusc.scene}
+    for city in ("singapore", "boston"):
+        tr, va = set(splits[f"train_{city}"]), set(splits[f"val_{city}"])
+        assert not tr & va
+        assert all(loc[n].startswith(city) for n in tr | va | set(splits[f"all_{city}"]))
+    assert splits["train_singapore"] and splits["val_boston"]
+    assert not set(splits["all_singapore"]) & set(splits["all_boston"])
+
+
+def _lidar_poses(nusc, scene):
+    """Per keyframe: (lidar global xy, lidar rotation) from the devkit tables."""
+    out = []
+    tok = scene["first_sample_token"]
+    while tok:
+        smp = nusc.get("sample", tok)
+        sd = nusc.get("sample_data", smp["data"]["LIDAR_TOP"])
+        ep = nusc.get("ego_pose", sd["ego_pose_token"])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        q_e, q_l = Quaternion(ep["rotation"]), Quaternion(cs["rotation"])
+        pos = np.array(ep["translation"]) + q_e.rotate(np.array(cs["translation"]))
+        out.append((smp, pos, q_e * q_l))
+        tok = smp["next"]
+    return out
+
+
+def test_commands_demo_plan_and_world(nusc):
+    plans = plan_scenes("demo", seed=0)
+    routes = [p.route for p in plans]
+    assert len(plans) == PRESETS["demo"]["scenes"] == 32
+    for r in ("left", "right", "straight"):
+        assert routes.count(r) >= 10
+    for p in plans:  # the exit curve reinforces the junction maneuver
+        if p.route in ("left", "right"):
+            assert np.sign(p.curve_out) == (1 if p.route == "left" else -1) and abs(p.curve_out) >= 0.9
+        else:
+            assert abs(p.curve_in) >= 0.7
+    assert {len({p.location for p in plans[i::4]}) for i in range(4)} == {1}
+    # commands over the fixture world's keyframes, by the VAD rule in the LIDAR_TOP frame
+    counts = np.zeros(3, int)
+    for sc in nusc.scene:
+        poses = _lidar_poses(nusc, sc)
+        for i, (_, pos, q) in enumerate(poses):
+            j = min(i + 6, len(poses) - 1)
+            local = q.inverse.rotate(poses[j][1] - pos)
+            counts[command_from_future(float(local[0]))] += 1
+    assert counts.sum() == 4 * 24
+    assert counts[CMD_LEFT] > 0 and counts[CMD_RIGHT] > 0 and counts[CMD_STRAIGHT] > 0
+
+
+def test_expert_never_overlaps_and_stays_on_road(world_root, nusc):
+    maps = {loc: NuScenesMap(str(world_root), map_name=loc) for loc in LOCATIONS}
+    checked = 0
+    for sc in nusc.scene:
+        loc = nusc.get("log", sc["log_token"])["location"]
+        m = maps[loc]
+        drivable = unary_union([m.extract_polygon(p) for rec in m.drivable_area for p in rec["polygon_tokens"]])
+        for smp, pos, q in _lidar_poses(nusc, sc):
+            fwd = q.rotate(np.array([0.0, 1.0, 0.0]))[:2]  # lidar y = forward
+            fwd /= np.linalg.norm(fwd)
+            left = np.array([-fwd[1], fwd[0]])
+            c = pos[:2] + 0.5 * fwd
+            ego = Polygon([c + sx * 2.042 * fwd + sy * 0.925 * left for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))])
+            assert drivable.buffer(0.1).contains(ego), f"{sc['name']}: ego off the drivable area"
+            for at in smp["anns"]:
+                box = nusc.get_box(at)
+                poly = Polygon(box.bottom_corners()[:2].T)
+                assert ego.intersection(poly).area < 1e-6, f"{sc['name']}: ego overlaps {box.name}"
+                checked += 1
+    assert checked > 500
+
+
+def _project(cs, pos_ego, yaw, corners_global):
+    """Project global points [N, 3] with a written calibrated_sensor + ego pose -> pixels [N, 2], depth [N]."""
+    q_e = Quaternion(axis=[0, 0, 1], angle=yaw)
+    p = np.array([q_e.inverse.rotate(c - pos_ego) for c in corners_global])
+    q_c = Quaternion(cs["rotation"])
+    pc = np.array([q_c.inverse.rotate(x - np.array(cs["translation"])) for x in p])
+    K = np.array(cs["camera_intrinsic"])
+    uv = pc @ K.T
+    return uv[:, :2] / uv[:, 2:3], pc[:, 2]
+
+
+def test_vehicle_ahead_appears_in_cam_front(nusc):
+    rng = np.random.default_rng(0)
+    world = build_world(rng, CITIES["boston-seaport"], "straight", (2000.0, 2000.0), 0.4, 120.0, 150.0)
+    lane = world.arms["S"].lanes_in[0]
+    s_ego = lane.length - 60.0
+    x, y, yaw = (float(v) for v in lane.pose(s_ego))
+    xa, ya, yawa = (float(v) for v in lane.pose(s_ego + 15.0 + 1.44))
+    car = {"x": xa, "y": ya, "yaw": yawa, "length": 4.6, "width": 1.9, "height": 1.65,
+           "colour": CLASS_COLOURS["vehicle.car"]}
+    without = render_frame(world, SIZE, (x, y), yaw, [])["CAM_FRONT"].astype(float)
+    with_car = render_frame(world, SIZE, (x, y), yaw, [car])["CAM_FRONT"].astype(float)
+    cs = next(c for c in nusc.calibrated_sensor
+              if nusc.get("sensor", c["sensor_token"])["channel"] == "CAM_FRONT")
+    c, s = math.cos(yawa), math.sin(yawa)
+    corners = np.array([[xa + c * u * 2.3 - s * v * 0.95, ya + s * u * 2.3 + c * v * 0.95, z]
+                        for u in (1, -1) for v in (1, -1) for z in (0.0, 1.65)])
+    uv, depth = _project(cs, np.array([x, y, 0.0]), yaw, corners)
+    assert (depth > 10).all()
+    u0, v0 = np.floor(uv.min(0)).astype(int)
+    u1, v1 = np.ceil(uv.max(0)).astype(int)
+    assert 0 < u0 < u1 < SIZE[0] and 0 < v0 < v1 < SIZE[1]
+    diff = np.abs(with_car - without).mean(-1)
+    inside = np.zeros(diff.shape, bool)
+    inside[v0 + 1:v1 - 1, u0 + 1:u1 - 1] = True
+    grown = np.zeros(diff.shape, bool)
+    grown[max(v0 - 2, 0):v1 + 2, max(u0 - 2, 0):u1 + 2] = True
+    assert diff[inside].mean() > 30.0
+    assert diff[~grown].mean() < 0.5
+
+
+def test_deterministic_and_refuses_overwrite(tmp_path):
+    kw = dict(preset="demo", seed=5, scenes=2, keyframes=6, image_size=(96, 64), workers=1)
+    a = synthesize(tmp_path / "a", **kw)
+    b = synthesize(tmp_path / "b", **kw)
+    for f in ("sample_annotation.json", "ego_pose.json", "scene.json"):
+        assert (a / VERSION / f).read_bytes() == (b / VERSION / f).read_bytes()
+    sd = json.load(open(a / VERSION / "sample_data.json"))
+    img = next(r["filename"] for r in sd if r["filename"].endswith(".jpg"))
+    assert (a / img).read_bytes() == (b / img).read_bytes()
+    assert (a / "maps/expansion/singapore-onenorth.json").read_bytes() == \
+        (b / "maps/expansion/singapore-onenorth.json").read_bytes()
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        synthesize(tmp_path / "a", **kw)
+    c = synthesize(tmp_path / "a", **dict(kw, seed=6), overwrite=True)
+    assert (c / VERSION / "sample_annotation.json").read_bytes() != (b / VERSION / "sample_annotation.json").read_bytes()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
