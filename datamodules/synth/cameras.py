@@ -148,13 +148,11 @@ class BevRaster:
     def _zebra(self, arm, world: World, colour) -> None:
         W = world.width
         for off in np.arange(-W / 2 + 0.4, W / 2 - 0.2, 1.0):
-            a = arm.centre.offset(off).xy
             x, y, yaw = arm.centre.pose(np.array([1.0, 4.0]))
             n = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
             p0 = np.stack([x, y], 1) + n * off
             p1 = p0 + n * 0.5
             quad = np.stack([p0[0], p0[1], p1[1], p1[0]])
-            del a
             cv2.fillConvexPoly(self.img, np.round(self.to_px(quad) * 4).astype(np.int32), colour, shift=2)
 
     def lookup(self, xy: np.ndarray) -> np.ndarray:

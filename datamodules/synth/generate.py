@@ -31,7 +31,7 @@ from coirl.datamodules.synth.expert import (
 from coirl.datamodules.synth.traffic import (
     DT, SIZES, Mover, Traj, box_corners, boxes_overlap, drive, simulate)
 from coirl.datamodules.synth.world import (
-    CITIES, DIRS, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
+    CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
 from coirl.datamodules.synth.writer import (
     CAMERA_CHANNELS, LIDAR_CHANNEL, LOCATIONS, TABLES, MapBuilder, NuScenesWriter, replace_dir,
     write_map_expansion)
@@ -700,4 +700,4 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
 
 
 __all__ = ["PRESETS", "ScenePlan", "plan_scenes", "simulate_scene", "generate_scene", "keyframe_commands",
-           "synthesize", "DIRS"]
+           "synthesize"]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from shapely import affinity
-from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
+from shapely.geometry import MultiPolygon, Point, Polygon, box
 from shapely.ops import unary_union
 
 from coirl.datamodules.synth.writer import MapBuilder, resample_polyline
@@ -461,7 +461,7 @@ def add_world_to_map(mb: MapBuilder, world: World) -> None:
     """Append this world's records to a location's :class:`MapBuilder` (all layers REFERENCE s.4)."""
     da_polys = [_add_poly(mb, p) for p in _polys(world.drivable)]
     da = mb.add_record("drivable_area", polygon_tokens=da_polys)
-    plaza_seg = mb.add_record("road_segment", polygon_token=_add_poly(mb, _polys(world.plaza)[0]),
+    mb.add_record("road_segment", polygon_token=_add_poly(mb, _polys(world.plaza)[0]),
                               is_intersection=True, drivable_area_token=da)
     seg_of = {}
     for name, poly in world.arm_polys.items():
@@ -526,8 +526,3 @@ def add_world_to_map(mb: MapBuilder, world: World) -> None:
         mb.layers["arcline_path_3"][tok] = [{"start_pose": [float(x0), float(y0), float(h0)], "end_pose":
                                              [float(path.xy[-1, 0]), float(path.xy[-1, 1]), float(path.yaw[-1])],
                                              **arc}]
-    del plaza_seg
-
-
-def line_string(xy) -> LineString:
-    return LineString(np.asarray(xy))
