@@ -28,12 +28,13 @@ works without ``find_unused_parameters`` tricks (REFERENCE section 5).
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
+import random
 from typing import Any
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -557,6 +558,19 @@ class CoIRLModule(pl.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["coirl_skipped_steps"] = self.skipped_steps
+        # group sampling draws from the global RNG: keep it so a resumed run continues exactly
+        name, keys, pos, has_gauss, cached = np.random.get_state()
+        checkpoint["coirl_rng"] = {  # plain types only: checkpoints load with weights_only=True
+            "torch": torch.get_rng_state(),
+            "random": random.getstate(),
+            "numpy": [name, keys.tolist(), int(pos), int(has_gauss), float(cached)],
+        }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.skipped_steps = int(checkpoint.get("coirl_skipped_steps", 0))
+        rng = checkpoint.get("coirl_rng")
+        if rng is not None:
+            torch.set_rng_state(rng["torch"])
+            random.setstate(rng["random"])
+            name, keys, pos, has_gauss, cached = rng["numpy"]
+            np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))

@@ -32,7 +32,9 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
 from torch.utils.data import DataLoader, Dataset
+from torchdata.stateful_dataloader import StatefulDataLoader
 
 from .cache import Cache, DataError, load_cache
 from .prepare import cache_path, expected_settings, prepare, validate_dataroot
@@ -493,11 +495,13 @@ class NuScenesDataModule(L.LightningDataModule):
 
     # -- loaders
     def _loader(self, which: str, shuffle: bool) -> DataLoader:
+        """A ``StatefulDataLoader`` (torchdata): Lightning saves its position and sampler
+        state in checkpoints, so a run stopped mid-epoch resumes at the next batch."""
         hp = self.hparams
         gen = torch.Generator().manual_seed(hp.seed) if shuffle else None
-        return DataLoader(self.dataset(which), batch_size=hp.batch_size, shuffle=shuffle, generator=gen,
-                          num_workers=hp.num_workers, collate_fn=collate, persistent_workers=hp.num_workers > 0,
-                          drop_last=False)
+        return StatefulDataLoader(self.dataset(which), batch_size=hp.batch_size, shuffle=shuffle, generator=gen,
+                                  num_workers=hp.num_workers, collate_fn=collate,
+                                  persistent_workers=hp.num_workers > 0, drop_last=False)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
