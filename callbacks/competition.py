@@ -15,12 +15,15 @@ deterministic, so under DDP the weights stay bit-identical on every rank.
 
 from __future__ import annotations
 
+import json
+import os
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
 from torch import Tensor, nn
 
+from coirl.report import atomic_write_text
 from coirl.rewards import competition_score
 
 RELEASE_MODULES: tuple[str, ...] = (
@@ -149,6 +152,13 @@ class Competition(pl.Callback):
             )
         self.acc = {"il": 0.0, "rl": 0.0}
         return action, winner
+
+    def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        """Write the comparison history to ``<log_dir>/competition.json`` (atomic) for reports."""
+        log_dir = trainer.log_dir  # a collective under DDP: every rank must ask
+        if trainer.is_global_zero and log_dir:
+            atomic_write_text(os.path.join(log_dir, "competition.json"),
+                              json.dumps({"wins": self.wins, "history": self.history}))
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:

@@ -29,7 +29,7 @@ class CompetitionDiagnostics(pl.Callback):
         self.history: list[dict[str, Any]] = []
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if trainer.global_step % self.every_n_steps != 0:
+        if (trainer.global_step - 1) % self.every_n_steps != 0:  # iterations 1, 1 + n, 1 + 2n, ...
             return
         plans, sigma, diag = outputs["plans"], outputs["sigma"], outputs.get("diag", {})
         row: dict[str, float] = {"step": float(trainer.global_step)}
@@ -46,8 +46,9 @@ class CompetitionDiagnostics(pl.Callback):
         pl_module.log_dict({f"diag/{k}": v for k, v in row.items() if k != "step"}, on_step=True, on_epoch=False)
 
     def on_fit_end(self, trainer, pl_module) -> None:
-        if trainer.is_global_zero and trainer.log_dir:
-            atomic_write_text(os.path.join(trainer.log_dir, "diagnostics.json"), json.dumps(self.history))
+        log_dir = trainer.log_dir  # a collective under DDP: every rank must ask
+        if trainer.is_global_zero and log_dir:
+            atomic_write_text(os.path.join(log_dir, "diagnostics.json"), json.dumps(self.history))
 
     def state_dict(self) -> dict[str, Any]:
         return {"history": list(self.history)}

@@ -6,6 +6,7 @@
   ``# base: <path>`` is read on top of that base (paths relative to the
   config), so one ablation file is one paper row.
 * ``coirl data synth|prepare|longtail``: the data tools.
+* ``coirl experiments --plan PLAN --out DIR``: seeds x configs -> results JSON, Markdown, plots.
 
 Errors the user can fix (unknown key, missing file, empty dataroot) print one
 line ``coirl: error: ...`` and exit 2; ``COIRL_DEBUG=1`` shows the traceback.
@@ -158,13 +159,23 @@ def _data_cli(argv: list[str]) -> None:
         print(f"{len(tokens)} tokens written to {args.out}")
 
 
-def main(argv: list[str] | None = None):
-    """Entry point; returns the LightningCLI object (for in-process use and tests)."""
+def main(argv: list[str] | None = None) -> None:
+    """The console script: returns nothing, so the exit status is 0 on success."""
+    run(argv)
+
+
+def run(argv: list[str] | None = None):
+    """Run the command in-process; returns the LightningCLI object (None for ``data``/``experiments``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("COIRL_DEBUG", "") not in ("", "0")
     try:
         if argv and argv[0] == "data":
             _data_cli(argv[1:])
+            return None
+        if argv and argv[0] == "experiments":
+            from coirl.experiments import experiments_main
+
+            experiments_main(argv[1:])
             return None
         return _lightning_cli(expand_configs(argv))
     except Exception as err:  # noqa: BLE001 - turned into one line below

@@ -207,7 +207,10 @@ class CoIRLModule(pl.LightningModule):
         self._test_records: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ model
-    def perceive(self, actor: str, img: Tensor, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None) -> dict:
+    def perceive(
+        self, actor: str, img: Tensor, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
+        static_past: bool = False,
+    ) -> dict:
         """Run the shared encoder and one actor on one frame.
 
         img ``[B, V, 3, H, W]``, lidar2img ``[B, V, 4, 4]``, cmd ``[B, 3]`` ->
@@ -219,9 +222,14 @@ class CoIRLModule(pl.LightningModule):
         feats, hw = self.encoder(img)
         tokens = self.actors[actor].encode(feats, hw, lidar2img, h_w)
         if self.temporal is not None:
-            if img_past is None:
-                raise ValueError("model.num_past_frames > 0 needs batches with 'img_past' (data.num_past_frames)")
-            past = [self.actors[actor].encode(self.encoder(img_past[:, p])[0], hw, lidar2img, h_w) for p in range(img_past.shape[1])]
+            P = self.hparams.num_past_frames
+            if static_past:
+                past = [tokens] * P
+            elif img_past is None or img_past.shape[1] != P:
+                raise ValueError(f"model.num_past_frames={P} needs batches with 'img_past' of {P} frames "
+                                 "(set data.num_past_frames to the same value)")
+            else:
+                past = [self.actors[actor].encode(self.encoder(img_past[:, p])[0], hw, lidar2img, h_w) for p in range(P)]
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
         out = self.actors[actor].plan(tokens, cmd)
         out["tokens"] = tokens
@@ -243,7 +251,7 @@ class CoIRLModule(pl.LightningModule):
 
     def wm_loss(self, batch: dict, cur: dict, name: str) -> Tensor:
         """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW)."""
-        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"])
+        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], static_past=True)
         pred = self.world_model(prev["tokens"], prev["mu"])
         return L.world_model_mse(pred, cur["tokens"].detach())
 
@@ -486,12 +494,12 @@ class CoIRLModule(pl.LightningModule):
             for part in gathered:
                 for name, rec in part.items():
                     records.setdefault(name, {}).update(rec)
+        log_dir = self.trainer.log_dir  # a collective under DDP: every rank must ask
         if self.trainer.is_global_zero:
             print(format_table(table, deploy=self.hparams.deploy_actor))
             path = self.test_output
             if path is None:
-                root = self.trainer.log_dir or self.trainer.default_root_dir
-                path = os.path.join(root, "test_results.json")
+                path = os.path.join(log_dir or self.trainer.default_root_dir, "test_results.json")
             write_test_json(path, table, records, model=self.hparams.strategy, hparams=dict(self.hparams))
             print(f"test results written to {path}")
         self.test_table = table

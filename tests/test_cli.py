@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from coirl.cli import UserError, config_bases, expand_configs, main
+from coirl.cli import UserError, config_bases, expand_configs
+from coirl.cli import run as main
 from tests.conftest import REPO, TINY_YAML, cli_args
 
 

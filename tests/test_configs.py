@@ -6,12 +6,18 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
-from coirl.cli import main
+from coirl.cli import run as main
 from tests.conftest import REPO, cli_args
 
+def _is_plan(path: Path) -> bool:
+    """Experiment plans (coirl experiments) are not trainer configs."""
+    return "runs" in (yaml.safe_load(path.read_text()) or {})
+
+
 CONFIGS = sorted(
-    str(p.relative_to(REPO)) for p in (REPO / "configs").rglob("*.yaml") if "pieces" not in p.parts
+    str(p.relative_to(REPO)) for p in (REPO / "configs").rglob("*.yaml") if "pieces" not in p.parts and not _is_plan(p)
 )
 
 

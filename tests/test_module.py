@@ -111,3 +111,6 @@ def test_temporal_variant_uses_past_frames():
     assert not torch.allclose(out["mu"], out2["mu"])
     with pytest.raises(ValueError, match="img_past"):
         m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None)
+    # the world model's T-3 frame: its own tokens stand in for its past
+    static = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None, static_past=True)
+    assert static["mu"].shape == out["mu"].shape and not torch.allclose(static["mu"], out["mu"])

@@ -35,7 +35,7 @@ def _run(world: Path, out: Path, max_steps: int, ckpt_path: str | None = None,
     dm = NuScenesDataModule(dataroot=str(world), image_size=(64, 36), batch_size=2)
     comp = Competition(every_n_steps=2, min_gap=-1.0, max_gap=1e9)  # fires every 2 steps, always merges
     ckpt = ModelCheckpoint(dirpath=str(out), every_n_train_steps=3, save_top_k=-1, filename="{step}")
-    trainer = pl.Trainer(max_steps=max_steps, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+    trainer = pl.Trainer(max_steps=max_steps, default_root_dir=str(out), accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                          enable_model_summary=False, limit_val_batches=0,
                          callbacks=[EMACritic(), comp, ckpt, *([StopAt(stop_at)] if stop_at else [])])
     trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)

@@ -1,0 +1,44 @@
+"""The experiment runner on a 2-config, 1-seed, few-step plan: JSON, Markdown and plots it writes."""
+
+from __future__ import annotations
+
+import json
+
+import yaml
+
+from coirl.experiments import run_plan
+from tests.conftest import REPO, TINY_YAML
+
+
+def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
+    plan = {
+        "dataroot": str(tiny_world), "preset": "demo", "seeds": [0],
+        "common": [TINY_YAML],
+        "runs": [
+            {"name": "LAW", "config": str(REPO / "configs/law.yaml")},
+            {"name": "CoIRL-AD", "config": str(REPO / "configs/ablations/no_competition.yaml"),
+             "args": ["--trainer.callbacks+", '{"class_path": "coirl.callbacks.Competition", '
+                      '"init_args": {"every_n_steps": 1, "min_gap": -1.0, "max_gap": 1.0e9}}']},
+        ],
+        "longtail": {"baseline": "LAW", "model": "CoIRL-AD"},
+        "notes": "tiny test plan",
+    }
+    plan_file = tmp_path / "plan.yaml"
+    plan_file.write_text(yaml.safe_dump(plan))
+    extra = ["--trainer.fast_dev_run", "0", "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
+             "--trainer.val_check_interval", "2", "--trainer.limit_test_batches", "3", "--model.log_figures", "false"]
+    doc = run_plan(str(plan_file), str(tmp_path / "out"), extra)
+    out = tmp_path / "out"
+    saved = json.loads((out / "results.json").read_text())
+    assert [r["name"] for r in saved["results"]] == ["LAW", "CoIRL-AD"]
+    law, coirl = saved["results"]
+    assert set(law["test"]) == {"il", "const_vel", "mean_cmd"} and set(coirl["test"]) >= {"il", "rl"}
+    assert law["steps"] == coirl["steps"] == 2
+    assert all(0 <= coirl["test"]["il"][k] < 100 for k in ("L2_avg", "Col_avg"))
+    assert coirl["competition"]["history"] and coirl["diagnostics"]
+    assert len(saved["longtail"]) == 4  # 2 models x {l2, collision}
+    md = (out / "results.md").read_text()
+    assert "| CoIRL-AD: RL actor |" in md and "| LAW: IL actor |" in md and "## Long-tail subsets" in md
+    assert "coirl experiments" in md and "tiny test plan" in md
+    assert (out / "competition_wins.png").stat().st_size > 1000
+    assert doc["results"][1]["test"] == coirl["test"]
