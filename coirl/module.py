@@ -207,33 +207,49 @@ class CoIRLModule(pl.LightningModule):
         self._test_records: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ model
-    def perceive(
-        self, actor: str, img: Tensor, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
-        static_past: bool = False,
-    ) -> dict:
-        """Run the shared encoder and one actor on one frame.
+    def encode_frames(self, img: Tensor, img_past: Tensor | None = None) -> dict:
+        """The shared encoder, run once per frame and reused by every actor.
 
-        img ``[B, V, 3, H, W]``, lidar2img ``[B, V, 4, 4]``, cmd ``[B, 3]`` ->
-        dict(tokens ``[B, N_t, D]``, mu ``[B, n, 2]``, sigma ``[B, n]``, ...).
-        With ``num_past_frames = P`` the tokens of frames T-1..T-P (``img_past``
-        ``[B, P, V, 3, H, W]``) are fused into the current tokens (temporal variant).
+        img ``[B, V, 3, H, W]`` (and ``img_past`` ``[B, P, V, 3, H, W]``) -> dict(feats
+        ``[B, V, h*w, D]``, hw, img_hw, past ``[B, P, V, h*w, D]`` or None).
         """
-        h_w = tuple(img.shape[-2:])
         feats, hw = self.encoder(img)
+        past = None
+        if self.temporal is not None and img_past is not None:
+            B, P = img_past.shape[:2]
+            past = self.encoder(img_past.flatten(0, 1))[0].unflatten(0, (B, P))
+        return {"feats": feats, "hw": hw, "img_hw": tuple(img.shape[-2:]), "past": past}
+
+    def perceive(
+        self, actor: str, img: Tensor | None, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
+        static_past: bool = False, frames: dict | None = None,
+    ) -> dict:
+        """One actor on one frame: latent tokens and plan.
+
+        img ``[B, V, 3, H, W]`` (or ``frames`` from :meth:`encode_frames`), lidar2img
+        ``[B, V, 4, 4]``, cmd ``[B, 3]`` -> dict(tokens ``[B, N_t, D]``, mu ``[B, n, 2]``,
+        sigma ``[B, n]``, modes, wp, frames). With ``num_past_frames = P`` the tokens of
+        frames T-1..T-P are fused into the current tokens (temporal variant);
+        ``static_past`` uses the current tokens as their own past instead (the T-3 frame
+        of the world-model loss, whose own past frames are not loaded).
+        """
+        if frames is None:
+            frames = self.encode_frames(img, img_past)
+        feats, hw, h_w = frames["feats"], frames["hw"], frames["img_hw"]
         tokens = self.actors[actor].encode(feats, hw, lidar2img, h_w)
         if self.temporal is not None:
             P = self.hparams.num_past_frames
             if static_past:
                 past = [tokens] * P
-            elif img_past is None or img_past.shape[1] != P:
+            elif frames["past"] is None or frames["past"].shape[1] != P:
                 raise ValueError(f"model.num_past_frames={P} needs batches with 'img_past' of {P} frames "
                                  "(set data.num_past_frames to the same value)")
             else:
-                past = [self.actors[actor].encode(self.encoder(img_past[:, p])[0], hw, lidar2img, h_w) for p in range(P)]
+                past = [self.actors[actor].encode(frames["past"][:, p], hw, lidar2img, h_w) for p in range(P)]
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
         out = self.actors[actor].plan(tokens, cmd)
         out["tokens"] = tokens
-        out["feats"] = (feats, hw, h_w)
+        out["frames"] = frames
         return out
 
     def forward(self, batch: dict) -> Tensor:
@@ -267,7 +283,7 @@ class CoIRLModule(pl.LightningModule):
         sample = step_aware_sample if hp.sampling == "step_aware" else naive_sample
         if self.behaviour_actor is not None:
             # PPO-lite: roll out the behaviour policy (previous iterate), score under the current one
-            feats, hw, h_w = cur["feats"]
+            feats, hw, h_w = cur["frames"]["feats"], cur["frames"]["hw"], cur["frames"]["img_hw"]
             with torch.no_grad():
                 old = self.behaviour_actor.plan(
                     self.behaviour_actor.encode(feats.detach(), hw, batch["lidar2img"], h_w), batch["ego_fut_cmd"]
@@ -349,8 +365,9 @@ class CoIRLModule(pl.LightningModule):
         hp = self.hparams
         il_on, rl_on = self.active_losses(step)
         outs: dict[str, dict] = {}
+        frames = self.encode_frames(batch["img"], batch.get("img_past"))  # once, shared by the actors
         for name in self.actors:
-            outs[name] = self.perceive(name, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))
+            outs[name] = self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)
         parts: dict[str, Tensor] = {}
         diag: dict[str, Tensor] = {}
         if il_on and self.il_name is not None:
@@ -426,8 +443,9 @@ class CoIRLModule(pl.LightningModule):
     # ------------------------------------------------------------ evaluation
     def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> dict[str, Tensor]:
         plans: dict[str, Tensor] = {}
+        frames = self.encode_frames(batch["img"], batch.get("img_past"))
         for name in self.actors:
-            plans[name] = self.perceive(name, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))["mu"]
+            plans[name] = self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)["mu"]
         plans["const_vel"] = constant_velocity(batch["ego_his_trajs"], self.hparams.n_steps)
         plans["mean_cmd"] = mean_per_command(batch["ego_fut_cmd"], self.mean_traj_table)
         for name, p in plans.items():
