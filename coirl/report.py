@@ -11,6 +11,8 @@ import os
 import tempfile
 from typing import Any
 
+from coirl.datamodules.longtail import FORMAT as PREDICTIONS_FORMAT
+
 COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "L2xCol")
 ROW_NAMES = {
     "il": "IL actor",
@@ -71,7 +73,7 @@ def _jsonable(v: Any) -> Any:
 def write_test_json(path: str, table: dict, records: dict, model: str, hparams: dict | None = None) -> None:
     """Summary table + per-actor per-sample predictions (longtail format)."""
     doc = {
-        "format": "coirl-predictions/1",
+        "format": PREDICTIONS_FORMAT,
         "model": model,
         "summary": table,
         "actors": records,

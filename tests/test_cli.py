@@ -98,3 +98,19 @@ def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys):
     assert len(doc["actors"]["il"]) == n_test
     rec = next(iter(doc["actors"]["il"].values()))
     assert len(rec["plan"]) == 6 and len(rec["l2"]) == 6 and len(rec["col"]) == 6
+
+
+def test_data_longtail_command(tmp_path, capsys):
+    from coirl.datamodules.longtail import make_entry, write_predictions
+
+    far = make_entry([[0, 1]] * 6, [0.5, 0.7, 0.9, 1.1, 1.3, 1.5], [0] * 6, True)  # L2@1/2/3s 0.6/0.8/1.0 -> not > 1.0
+    farther = make_entry([[0, 1]] * 6, [0.5, 0.7, 0.9, 1.1, 1.3, 1.7], [0] * 6, True)  # @3s 1.033 > 1.0
+    hit = make_entry([[0, 1]] * 6, [0.0] * 6, [0, 0, 0, 0, 0, 1], True)
+    write_predictions(tmp_path / "a.json", "law", {"il": {"t1": far, "t2": hit}})
+    write_predictions(tmp_path / "b.json", "coirl", {"il": {"t1": farther, "t2": make_entry([[0, 1]] * 6, [0.0] * 6, [0] * 6, True)}})
+    for kind, expected in (("l2", ["t1"]), ("collision", ["t2"])):
+        out = tmp_path / f"{kind}.txt"
+        main(["data", "longtail", "--pred", str(tmp_path / "a.json"), "--pred", str(tmp_path / "b.json"),
+              "--kind", kind, "--out", str(out)])
+        assert out.read_text().split() == expected
+    assert "1 tokens written" in capsys.readouterr().out
