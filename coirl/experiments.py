@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import os
+import re
 import statistics
 import sys
 import time
@@ -52,10 +53,15 @@ def load_plan(path: str) -> dict[str, Any]:
     return plan
 
 
+def _slug(name: str) -> str:
+    """A run name as one folder name ('CoIRL-AD w/o comp' -> 'CoIRL-AD_w_o_comp')."""
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", name).strip("_")
+
+
 def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str]) -> dict[str, Any]:
     from coirl.cli import run as coirl_main
 
-    run_dir = out / "runs" / f"{run['name'].replace(' ', '_')}-seed{seed}"
+    run_dir = out / "runs" / f"{_slug(run['name'])}-seed{seed}"
     test_json = run_dir / "test.json"
     args = ["fit", "--config", run["config"]]
     for c in plan.get("common", []):
@@ -90,7 +96,7 @@ def _read_json(path: Path, default):
 def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> dict:
     from coirl.cli import run as coirl_main
 
-    test_json = out / "runs" / f"{res['name'].replace(' ', '_')}-seed{res['seed']}" / f"test_{tag}.json"
+    test_json = out / "runs" / f"{_slug(res['name'])}-seed{res['seed']}" / f"test_{tag}.json"
     args = ["test", "--config", res["config"]]
     for c in plan.get("common", []):
         args += ["--config", c]

@@ -126,7 +126,6 @@ class CoIRLModule(pl.LightningModule):
         self.metric_protocol, self.metric_averaging = metric_protocol, metric_averaging
         self.test_output, self.log_figures = test_output, log_figures
         self.automatic_optimization = False
-        hp = self.hparams
         try:
             self.reward_cfg = RewardConfig(**(reward or {}))
         except TypeError as err:
@@ -260,7 +259,6 @@ class CoIRLModule(pl.LightningModule):
     # ----------------------------------------------------------------- losses
     def il_losses(self, batch: dict, cur: dict, name: str) -> dict[str, Tensor]:
         """L_IL = L_imi + alpha L_wm (paper s.3.1) for actor ``name``; ``cur`` is its output on frame T."""
-        hp = self.hparams
         out = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"])}
         out["wm"] = self.wm_loss(batch, cur, name)
         return out

@@ -7,10 +7,9 @@ The per-sample part follows the prediction-file format that
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from typing import Any
 
+from coirl.datamodules.atomic import atomic_write_text
 from coirl.datamodules.longtail import FORMAT as PREDICTIONS_FORMAT
 
 COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "L2xCol")
@@ -43,21 +42,6 @@ def format_table(table: dict[str, dict[str, float]], deploy: str | None = None) 
     if n is not None:
         lines.append(f"samples (fut_valid): {int(n)}")
     return "\n".join(lines)
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _jsonable(v: Any) -> Any:

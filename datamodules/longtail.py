@@ -32,10 +32,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .cache import DataError
 
 FORMAT = "coirl-predictions/1"
@@ -55,13 +54,7 @@ def write_predictions(path: str | Path, model: str, actors: dict[str, dict[str, 
     """Write a prediction file atomically; ``actors`` = {actor: {token: entry}}."""
     obj = {"format": FORMAT, "model": str(model), "actors": actors}
     _validate(obj, Path(path))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, separators=(",", ":"))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(obj, separators=(",", ":")))
 
 
 def _check_entry(e: dict, where: str, token: str) -> None:
@@ -141,10 +134,5 @@ def longtail_tokens(pred_files: list[str], kind: str, actor: str = "il") -> list
 def build_longtail(pred_files: list[str], kind: str, out: str, actor: str = "il") -> list[str]:
     """Write the ``kind`` long-tail subset's tokens to ``out`` (sorted, one per line); returns them."""
     tokens = longtail_tokens(pred_files, kind, actor)
-    path = Path(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write("".join(t + "\n" for t in tokens))
-    os.replace(tmp, path)
+    atomic_write_text(out, "".join(t + "\n" for t in tokens))
     return tokens

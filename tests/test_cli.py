@@ -13,7 +13,7 @@ import torch
 
 from coirl.cli import UserError, config_bases, expand_configs
 from coirl.cli import run as main
-from tests.conftest import REPO, TINY_YAML, cli_args
+from tests.conftest import REPO, cli_args
 
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:

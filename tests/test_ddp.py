@@ -7,7 +7,6 @@ import json
 
 import lightning.pytorch as pl
 import pytest
-import torch
 
 from coirl.callbacks import Competition, EMACritic
 from coirl.datamodules import NuScenesDataModule

@@ -145,7 +145,6 @@ def drive(m: Mover, others: list[Traj], n: int, log: list | None = None) -> Traj
     step = 2
     ss = path.s[::step]
     env = speed_envelope(path, m.v_des, m.b_comf)
-    H = max([o.horizon_steps for o in others] + [1])
     near = []
     for oi, o in enumerate(others):
         # cheap pre-filter: skip others that never come within 40 m of the path's bbox

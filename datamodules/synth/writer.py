@@ -23,6 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from coirl.datamodules.atomic import atomic_write_bytes
+from coirl.datamodules.schema import CAMERAS
+
 TABLES: tuple[str, ...] = (
     "category",
     "attribute",
@@ -100,14 +103,7 @@ VISIBILITY: tuple[tuple[str, str, str], ...] = (
     ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
 )
 
-CAMERA_CHANNELS: tuple[str, ...] = (
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
+CAMERA_CHANNELS: tuple[str, ...] = CAMERAS
 LIDAR_CHANNEL = "LIDAR_TOP"
 
 # Map-expansion layers: list layers and dict layers (REFERENCE section 4).
@@ -144,19 +140,6 @@ def _floats(values: Iterable[float], n: int, field: str) -> list[float]:
     if not all(np.isfinite(out)):
         raise ValueError(f"{field}: non-finite value in {out}")
     return out
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _placeholder_png() -> bytes:
@@ -411,7 +394,7 @@ class NuScenesWriter:
         for rec in maps:
             path = self.dataroot / rec["filename"]
             if not path.exists():
-                _atomic_write_bytes(path, png)
+                atomic_write_bytes(path, png)
         final = self.dataroot / self.version
         tmp = Path(tempfile.mkdtemp(prefix=f".{self.version}.tmp-", dir=self.dataroot))
         try:
@@ -548,5 +531,5 @@ def write_map_expansion(dataroot: str | Path, location: str, layers: dict,
             canvas_edge = [3000.0, 3000.0]
     obj["canvas_edge"] = [float(c) for c in canvas_edge]
     path = Path(dataroot) / "maps" / "expansion" / f"{location}.json"
-    _atomic_write_bytes(path, json.dumps(obj, separators=(",", ":")).encode())
+    atomic_write_bytes(path, json.dumps(obj, separators=(",", ":")).encode())
     return path
