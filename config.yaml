@@ -148,10 +148,10 @@ model:
   deploy_actor: il
   metric_protocol: raster
   metric_averaging: stp3
-  test_output: /tmp/pytest-of-root/pytest-40/test_checkpoint_then_test_roun0/test.json
+  test_output: /tmp/pytest-of-root/pytest-41/test_checkpoint_then_test_roun0/test.json
   log_figures: true
 data:
-  dataroot: /tmp/pytest-of-root/pytest-40/tiny_world0/world
+  dataroot: /tmp/pytest-of-root/pytest-41/tiny_world0/world
   version: v1.0-synth
   cache_dir: null
   train_split: train
@@ -187,6 +187,6 @@ data:
   seed: 0
   prepare_workers: null
 test_after_fit: true
-ckpt_path: /tmp/pytest-of-root/pytest-40/test_checkpoint_then_test_roun0/runs/demo/version_0/checkpoints/last.ckpt
+ckpt_path: /tmp/pytest-of-root/pytest-41/test_checkpoint_then_test_roun0/runs/demo/version_0/checkpoints/last.ckpt
 verbose: true
 weights_only: null

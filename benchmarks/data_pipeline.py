@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> float:
     ap.add_argument("--prepare-workers", type=int, default=None)
     ap.add_argument("--dataroot", default=None, help="existing dataroot to use instead of synthesizing")
     ap.add_argument("--version", default="v1.0-synth")
+    ap.add_argument("--train-step", choices=["demo", "paper"], default=None,
+                    help="also time CoIRL-AD training steps of that model size on these batches and print "
+                         "pipeline samples/s over the step's consumption (last line data_over_consumption)")
     args = ap.parse_args(argv)
 
     from coirl.datamodules import NuScenesDataModule, check_batch, prepare
@@ -63,7 +66,30 @@ def main(argv: list[str] | None = None) -> float:
         warm, _ = epoch_rate(dm.train_dataloader())
         print(f"warm_epoch_samples_per_s: {warm:.1f} (image cache hits)")
         print(f"data_samples_per_s: {warm:.1f}")
+        if args.train_step:
+            consumption = train_consumption(args.train_step, next(iter(dm.train_dataloader())))
+            print(f"training consumption ({args.train_step} CoIRL-AD, batch {args.batch_size}, "
+                  f"{args.image_size[0]}x{args.image_size[1]}): {consumption:.1f} samples/s")
+            print(f"data_over_consumption: {warm / consumption:.2f}")
     return warm
+
+
+def train_consumption(size: str, batch: dict, steps: int = 3) -> float:
+    """Samples per second that CoIRL-AD training steps of model ``size`` consume on ``batch``."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.step_time import SIZES, build, one_step
+
+    torch.set_flush_denormal(True)
+    m, opts = build("coirl", SIZES[size])
+    one_step(m, opts, batch)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        one_step(m, opts, batch)
+    return steps * len(batch["token"]) / (time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

@@ -276,11 +276,29 @@ def render_markdown(doc: dict, plots: list[str]) -> str:
     return "\n".join(lines)
 
 
+def render(out: str) -> None:
+    """Re-render ``<out>/results.md`` and the plots from ``<out>/results.json`` (no training),
+    taking the notes from the plan file as it is now."""
+    out_dir = Path(out)
+    doc = json.loads((out_dir / "results.json").read_text())
+    if Path(doc["plan_file"]).is_file():
+        doc["plan"]["notes"] = load_plan(doc["plan_file"]).get("notes")
+    plots = write_plots(doc["results"], out_dir)
+    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
+
+
 def experiments_main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(prog="coirl experiments")
-    ap.add_argument("--plan", required=True)
+    ap.add_argument("--plan", help="the plan to run (YAML)")
     ap.add_argument("--out", default="docs")
+    ap.add_argument("--render-only", action="store_true", help="re-render results.md from <out>/results.json")
     ap.add_argument("extra", nargs="*", help="extra coirl fit arguments for every run (after --)")
     args = ap.parse_args(argv)
+    if args.render_only:
+        render(args.out)
+        print(f"re-rendered {Path(args.out) / 'results.md'}")
+        return
+    if not args.plan:
+        ap.error("--plan is required (or --render-only)")
     doc = run_plan(args.plan, args.out, args.extra)
     print(f"{len(doc['results'])} runs; results in {Path(args.out) / 'results.md'}")

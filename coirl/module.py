@@ -87,6 +87,7 @@ class CoIRLModule(pl.LightningModule):
         # integration and RL (paper s.3.3-3.4, Appendix)
         strategy: str = "decoupled",
         rl_start_step: int = 0,
+        rl_init_from_il: bool = False,
         rl_method: str = "adcgs",
         sampling: str = "step_aware",
         group_size: int = 32,
@@ -175,6 +176,9 @@ class CoIRLModule(pl.LightningModule):
                 for n in names
             }
         )
+        if rl_init_from_il and {"il", "rl"} <= set(names):
+            # same starting point, so the competition's weight averaging interpolates within one basin
+            self.actors["rl"].load_state_dict(self.actors["il"].state_dict())
         self.temporal = nn.Linear(embed_dims * (num_past_frames + 1), embed_dims) if num_past_frames > 0 else None
         self.world_model = LatentWorldModel(
             embed_dims=embed_dims, n_steps=n_steps, num_layers=wm_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout

@@ -42,3 +42,9 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     assert "coirl experiments" in md and "tiny test plan" in md
     assert (out / "competition_wins.png").stat().st_size > 1000
     assert doc["results"][1]["test"] == coirl["test"]
+    # re-rendering from results.json reproduces the document
+    from coirl.experiments import render
+
+    (out / "results.md").unlink()
+    render(str(out))
+    assert (out / "results.md").read_text() == md

@@ -114,3 +114,11 @@ def test_temporal_variant_uses_past_frames():
     # the world model's T-3 frame: its own tokens stand in for its past
     static = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None, static_past=True)
     assert static["mu"].shape == out["mu"].shape and not torch.allclose(static["mu"], out["mu"])
+
+
+def test_rl_actor_can_start_as_a_copy_of_the_il_actor():
+    m = tiny_module(rl_init_from_il=True)
+    il, rl = m.actors["il"].state_dict(), m.actors["rl"].state_dict()
+    assert all(torch.equal(il[k], rl[k]) for k in il)
+    m2 = tiny_module()
+    assert not torch.equal(m2.actors["il"].planning_head[0].weight, m2.actors["rl"].planning_head[0].weight)
