@@ -101,7 +101,8 @@ def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> 
     for c in plan.get("common", []):
         args += ["--config", c]
     args += ["--data.dataroot", plan["dataroot"], "--data.token_file", tokens, "--ckpt_path", res["ckpt"],
-             "--model.test_output", str(test_json), "--trainer.logger", "false"]
+             "--model.test_output", str(test_json), "--trainer.logger", "false",
+             "--trainer.default_root_dir", str(test_json.parent)]
     coirl_main(args)
     return json.loads(test_json.read_text())["summary"]
 

@@ -86,7 +86,7 @@ def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys):
     out_json = tmp_path / "test.json"
     test = main(["test", *cli_args(tiny_world, "configs/demo.yaml", extra=(
         "--trainer.fast_dev_run", "0", "--ckpt_path", str(ckpt), "--model.test_output", str(out_json),
-        "--trainer.logger", "false"))])
+        "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "test")))])
     for k, v in test.model.state_dict().items():
         assert torch.equal(v, weights[k]), k
     printed = capsys.readouterr().out
