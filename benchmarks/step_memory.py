@@ -33,9 +33,7 @@ def child(kind: str, size: str, image: str) -> None:
     w, h = map(int, image.split("x"))
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     batch = make_batch(B=8 if size == "demo" else 1, A=16, H=h, W=w)
-    m, opts = build(kind, SIZES[size])
-    m.to(dev)
-    opts, _ = m.configure_optimizers()
+    m, opts = build(kind, SIZES[size])  # build() already moved it to the device
     batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if dev == "cuda":

@@ -33,6 +33,14 @@ SIZES = {
 }
 
 
+DEVICE = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def sync() -> None:
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
+
+
 def one_step(m: CoIRLModule, opts: list[torch.optim.Optimizer], batch: dict) -> None:
     parts, _, _ = m.compute_losses(batch, step=0)
     for o in opts:
@@ -40,11 +48,12 @@ def one_step(m: CoIRLModule, opts: list[torch.optim.Optimizer], batch: dict) -> 
     sum(parts.values()).backward()
     for o in opts:
         o.step()
+    sync()
 
 
 def build(kind: str, size: dict) -> tuple[CoIRLModule, list]:
     torch.manual_seed(0)
-    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", **size)
+    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", **size).to(DEVICE)
     opts, _ = m.configure_optimizers()
     return m, opts
 
@@ -98,7 +107,7 @@ def main() -> None:
     for size in args.sizes:
         w, h = map(int, (args.demo_image if size == "demo" else args.paper_image).split("x"))
         bsz = args.demo_batch if size == "demo" else 1
-        batch = make_batch(B=bsz, A=16, H=h, W=w)
+        batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v for k, v in make_batch(B=bsz, A=16, H=h, W=w).items()}
         law, law_opt = build("law", SIZES[size])
         coirl, coirl_opt = build("coirl", SIZES[size])
         for m, o in ((law, law_opt), (coirl, coirl_opt)):
@@ -111,21 +120,23 @@ def main() -> None:
                 times[name].append(time.perf_counter() - t0)
         med = {k: statistics.median(v) for k, v in times.items()}
         ratios[size] = med["coirl"] / med["law"]
-        print(f"[{size}] batch {bsz}, images {w}x{h}, {args.steps} interleaved steps on {'cuda' if torch.cuda.is_available() else 'cpu'}")
+        print(f"[{size}] batch {bsz}, images {w}x{h}, {args.steps} interleaved steps on {DEVICE.type}")
         print(f"[{size}] LAW step {med['law'] * 1e3:.1f} ms, CoIRL-AD step {med['coirl'] * 1e3:.1f} ms, ratio {ratios[size]:.3f}")
         coirl.eval()
         law.eval()
         with torch.no_grad():
             prof = profile_coirl(coirl, batch)
-            lat = {}
-            for name, m in (("law", law), ("coirl", coirl)):
-                m(batch)
-                ts = []
-                for _ in range(args.steps):
+            # deployed planner: one actor; interleaved, median of 10, after a warm-up of each
+            law(batch)
+            coirl(batch)
+            ts: dict[str, list[float]] = {"law": [], "coirl": []}
+            for _ in range(10):
+                for name, m in (("law", law), ("coirl", coirl)):
                     t0 = time.perf_counter()
                     m(batch)
-                    ts.append(time.perf_counter() - t0)
-                lat[name] = statistics.median(ts)
+                    sync()
+                    ts[name].append(time.perf_counter() - t0)
+            lat = {k: statistics.median(v) for k, v in ts.items()}
         total = sum(prof.values())
         print(f"[{size}] CoIRL-AD forward profile ({total * 1e3:.1f} ms):")
         for k, v in sorted(prof.items(), key=lambda kv: -kv[1]):
@@ -133,6 +144,7 @@ def main() -> None:
         print(f"[{size}] deployed planner latency CoIRL-AD / LAW: {lat['coirl'] / lat['law']:.3f}")
     for size, r in ratios.items():
         print(f"step_time_ratio_{size}: {r:.3f}")
+
 
 
 if __name__ == "__main__":
