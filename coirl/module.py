@@ -443,27 +443,30 @@ class CoIRLModule(pl.LightningModule):
         }
 
     # ------------------------------------------------------------ evaluation
-    def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> dict[str, Tensor]:
+    def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> tuple[dict[str, Tensor], dict[str, dict]]:
+        """Plans of every actor and baseline, ``[B, n, 2]`` each, and their per-sample errors
+        (computed once: the raster protocol is the costly part of evaluation)."""
         plans: dict[str, Tensor] = {}
         frames = self.encode_frames(batch["img"], batch.get("img_past"))
         for name in self.actors:
             plans[name] = self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)["mu"]
         plans["const_vel"] = constant_velocity(batch["ego_his_trajs"], self.hparams.n_steps)
         plans["mean_cmd"] = mean_per_command(batch["ego_fut_cmd"], self.mean_traj_table)
+        errors = {name: planning_errors(p, batch, protocol=self.metric_protocol) for name, p in plans.items()}
         for name, p in plans.items():
-            self.metrics[f"{stage}_{name}"].update(p, batch)
-        return plans
+            self.metrics[f"{stage}_{name}"].update(p, batch, errors=errors[name])
+        return plans, errors
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        plans = self._eval_step("val", batch, batch_idx)
+        plans, _ = self._eval_step("val", batch, batch_idx)
         if batch_idx == 0 and self.log_figures:
             self._figure_sample = {"batch": {k: (v[:1].cpu() if torch.is_tensor(v) else v[:1]) for k, v in batch.items()},
                                    "plans": {k: v[:1].cpu() for k, v in plans.items()}}
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
-        plans = self._eval_step("test", batch, batch_idx)
+        plans, errors = self._eval_step("test", batch, batch_idx)
         for name, p in plans.items():
-            err = planning_errors(p, batch, protocol=self.metric_protocol)
+            err = errors[name]
             rec = self._test_records.setdefault(name, {})
             pos = p.cumsum(1).cpu()
             for i, tok in enumerate(batch["token"]):

@@ -141,11 +141,12 @@ class PlanningMetrics(torchmetrics.Metric):
         self.add_state("col_sum", default=torch.zeros(n_future), dist_reduce_fx="sum")
         self.add_state("count", default=torch.zeros(()), dist_reduce_fx="sum")
 
-    def update(self, pred: Tensor, batch: dict) -> None:
-        """Accumulate a batch: ``pred`` ``[B, n, 2]`` predicted displacements."""
+    def update(self, pred: Tensor, batch: dict, errors: dict[str, Tensor] | None = None) -> None:
+        """Accumulate a batch: ``pred`` ``[B, n, 2]`` predicted displacements; ``errors``: this
+        metric's :func:`planning_errors` of ``pred`` when the caller already has them."""
         if pred.shape[1] != self.n_future:
             raise ValueError(f"PlanningMetrics.update: pred has {pred.shape[1]} steps, metric built for n_future={self.n_future}")
-        err = planning_errors(pred, batch, self.protocol)
+        err = planning_errors(pred, batch, self.protocol) if errors is None else errors
         w = err["valid"].to(self.l2_sum.dtype)[:, None]
         self.l2_sum += (err["l2"].to(self.l2_sum) * w).sum(dim=0)
         self.col_sum += (err["col"].to(self.col_sum) * w).sum(dim=0)
