@@ -86,6 +86,21 @@ def test_torchvision_backbones_construct_and_run(name: str, size: tuple[int, int
     assert torch.isfinite(feats).all()
 
 
+@pytest.mark.parametrize("name,size", [("resnet18", (64, 96)), ("swin_t", (64, 64)), ("small_cnn", (32, 48))])
+def test_early_fusion_stacks_past_frames_on_every_backbone(name: str, size: tuple[int, int]) -> None:
+    torch.manual_seed(0)
+    enc = ImageEncoder(name, D, in_frames=3).eval()
+    img, past = torch.randn(1, 2, 3, *size), torch.randn(1, 2, 2, 3, *size)
+    feats, _ = enc(img, past)
+    moved = past.clone()
+    moved[:, 1] += 1.0  # frame T-2 only
+    assert not torch.allclose(enc(img, moved)[0], feats)
+    with pytest.raises(ValueError, match="data.num_past_frames=2"):
+        enc(img)
+    with pytest.raises(ValueError, match="single-frame"):
+        ImageEncoder(name, D)(img, past[:, :1])
+
+
 def test_frozen_bn_and_weights_loading(tmp_path) -> None:
     enc = ImageEncoder("resnet18", D, frozen_bn=True)
     assert not any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
@@ -96,6 +111,10 @@ def test_frozen_bn_and_weights_loading(tmp_path) -> None:
     enc2 = ImageEncoder("resnet18", D, weights=str(path))
     assert torch.equal(enc2.backbone.conv1.weight, net.conv1.weight)
     assert torch.equal(enc2.backbone.layer4[1].bn2.running_var, net.layer4[1].bn2.running_var)
+    # early fusion on loaded weights: frame T keeps them, the past frame starts at zero
+    enc3 = ImageEncoder("resnet18", D, weights=str(path), in_frames=2)
+    assert torch.equal(enc3.backbone.conv1.weight[:, :3], net.conv1.weight)
+    assert not enc3.backbone.conv1.weight[:, 3:].any()
     with pytest.raises(RuntimeError, match="does not match the backbone"):
         ImageEncoder("small_cnn", D, weights=str(path))
     with pytest.raises(FileNotFoundError, match="option `weights`"):
@@ -139,9 +158,27 @@ def test_latent_extractor_shapes_and_per_view_attention() -> None:
     tokens2 = lat(feats2, (6, 10), l2i, IMG_HW)
     torch.testing.assert_close(tokens2[:, :8], tokens[:, :8])
     torch.testing.assert_close(tokens2[:, 10:], tokens[:, 10:])
+    # PETR: the position embedding enters the keys only, so zero image features read as
+    # the same tokens whatever the camera geometry (values carry no position)
+    zero = torch.zeros_like(feats)
+    torch.testing.assert_close(lat(zero, (6, 10), l2i, IMG_HW), lat(zero, (6, 10), make_lidar2img(2) * 1.3, IMG_HW))
+    assert not torch.allclose(tokens, lat(feats, (6, 10), make_lidar2img(2) * 1.3, IMG_HW))
     assert (tokens2[:, 8:10] - tokens[:, 8:10]).abs().max() > 1e-3
     with pytest.raises(ValueError, match="LatentExtractor"):
         lat(torch.randn(2, 5, 60, D), (6, 10), l2i[:, :5], IMG_HW)
+
+
+def test_latent_tokens_carry_the_image_at_init() -> None:
+    """Queries are positional (content starts at zero), so even small image features set the
+    tokens: std across samples ~ the token scale, not ~1 % of it (the constant-query design)."""
+    torch.manual_seed(0)
+    lat = LatentExtractor(D, **LATENT, num_heads=4, ffn_dims=64, dropout=0.0).eval()
+    feats = 0.05 * torch.randn(8, 6, 60, D)  # image features far smaller than the position embedding
+    tokens = lat(feats, (6, 10), make_lidar2img(8), IMG_HW)
+    assert tokens.std(dim=0).mean() > 0.5
+    actor = Actor(D, num_heads=4, ffn_dims=64, dropout=0.0, latent=dict(LATENT)).eval()
+    wp = actor.waypoints(tokens)
+    assert wp.std(dim=0).mean() > 0.3
 
 
 def test_actor_forward_shapes_cmd_selection_and_gradients() -> None:
@@ -275,7 +312,7 @@ def test_paper_size_head_dims() -> None:
     assert actor.latent.view_queries.shape == (6, 6, 256)
     assert actor.latent.num_tokens == 36
     assert actor.planning_head[-1].out_features == 6
-    assert actor.latent.view_decoders[0].layers[0].linear1.out_features == 1024
-    assert actor.latent.view_decoders[0].layers[0].self_attn.num_heads == 8
+    assert actor.latent.view_decoders[0][0].ffn[0].out_features == 1024
+    assert actor.latent.view_decoders[0][0].cross_attn.num_heads == 8
     assert LatentWorldModel(256).fuse[0].in_features == 268
     assert len(Critic(256).decoder.layers) == 2

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from coirl.model.perception import LatentExtractor, transformer_decoder
+from coirl.model.perception import LatentExtractor, decode_queries, query_decoder
 
 MASKS: tuple[str, ...] = ("none", "ar", "inverse")
 
@@ -79,7 +79,7 @@ class Actor(nn.Module):
             raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
         self.latent = LatentExtractor(**latent_kwargs)
         self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims) * 0.02)
-        self.waypoint_decoder = transformer_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
+        self.waypoint_decoder = query_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
         self.waypoint_attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
         self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
         self.stochastic_head = mlp([embed_dims, embed_dims, 1])
@@ -101,8 +101,7 @@ class Actor(nn.Module):
 
     def waypoints(self, tokens: Tensor) -> Tensor:
         """Waypoint features ``s_w = CrossAttn(Q_w, s, s)``: ``tokens [B, N_t, D] -> [B, n, D]``."""
-        q = self.waypoint_queries.unsqueeze(0).expand(tokens.shape[0], -1, -1)
-        return self.waypoint_decoder(q, tokens)
+        return decode_queries(self.waypoint_decoder, self.waypoint_queries, tokens)
 
     def refine(self, wp: Tensor) -> Tensor:
         """Backward-planning / AR self-attention over ``wp [B, n, D]`` (output replaces it); identity for ``"none"``."""

@@ -6,6 +6,11 @@ learned view queries (6 views x 6 queries) each decoded by its own 1-layer trans
 decoder attending only to that view's tokens, giving the latent state s [B, N_t=36, D=256].
 Section 2 (CoIRL-AD): the encoder (backbone + projection) is shared between the actors;
 each actor owns a :class:`LatentExtractor`.
+
+Temporal variant (ours, REFERENCE s.2 "not in the release"), early fusion: with
+``in_frames = 1 + P`` the views of frames T, T-1..T-P are stacked on the channel axis
+before the backbone, whose first convolution takes ``3 * in_frames`` channels
+(:func:`inflate_first_conv`), so motion (ego speed) is visible to the first layer.
 """
 
 from __future__ import annotations
@@ -80,6 +85,34 @@ class _SmallCNN(nn.Module):
         return self.body(x)
 
 
+def inflate_first_conv(conv: nn.Conv2d, in_frames: int, zero_past: bool) -> nn.Conv2d:
+    """``conv`` (3 input channels) widened to ``3 * in_frames``: channels 0..2 keep its weights
+    (frame T), the past frames' channels are zero (``zero_past``, keeps a loaded model's
+    single-frame behaviour at the start) or drawn with the same std as the existing weights."""
+    if conv.in_channels != 3:
+        raise ValueError(f"ImageEncoder: first convolution has {conv.in_channels} input channels, expected 3")
+    if in_frames == 1:
+        return conv
+    new = nn.Conv2d(3 * in_frames, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                    conv.dilation, conv.groups, conv.bias is not None, conv.padding_mode)
+    with torch.no_grad():
+        w = conv.weight
+        past = [torch.zeros_like(w) if zero_past else torch.randn_like(w) * w.std() for _ in range(in_frames - 1)]
+        new.weight.copy_(torch.cat([w, *past], dim=1))
+        if conv.bias is not None:
+            new.bias.copy_(conv.bias)
+    return new
+
+
+def _first_conv_owner(backbone: nn.Module) -> tuple[nn.Module, str]:
+    """(parent module, attribute name) of the backbone's image-facing convolution."""
+    if isinstance(backbone, _SwinTrunk):
+        return backbone.features[0], "0"  # patch embedding Conv2d(3, 96, 4, 4)
+    if isinstance(backbone, _ResNetTrunk):
+        return backbone, "conv1"
+    return backbone.body, "0"
+
+
 def _load_backbone_weights(backbone: nn.Module, path: str) -> None:
     """Load a local state_dict (torchvision layout, classifier keys ignored) into ``backbone``."""
     if not os.path.isfile(path):
@@ -118,8 +151,11 @@ class ImageEncoder(nn.Module):
         weights: str | None = None,
         small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128),
         frozen_bn: bool = False,
+        in_frames: int = 1,
     ) -> None:
         super().__init__()
+        if in_frames < 1:
+            raise ValueError(f"ImageEncoder: in_frames must be >= 1, got {in_frames}")
         if backbone == "swin_t":
             self.backbone: nn.Module = _SwinTrunk()
         elif backbone in _RESNET_CHANNELS:
@@ -130,6 +166,9 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
         if weights:
             _load_backbone_weights(self.backbone, weights)
+        owner, attr = _first_conv_owner(self.backbone)
+        setattr(owner, attr, inflate_first_conv(getattr(owner, attr), in_frames, zero_past=bool(weights)))
+        self.in_frames = in_frames
         self.backbone_name = backbone
         self.embed_dims = embed_dims
         self.proj = nn.Linear(self.backbone.out_channels, embed_dims)
@@ -138,11 +177,22 @@ class ImageEncoder(nn.Module):
         """Parameters of the backbone only (the projection is not included), for the lr multiplier."""
         return self.backbone.parameters()
 
-    def forward(self, img: Tensor) -> tuple[Tensor, tuple[int, int]]:
-        """``img [B, V, 3, H, W] -> feats [B, V, h*w, D], (h, w)``."""
+    def forward(self, img: Tensor, img_past: Tensor | None = None) -> tuple[Tensor, tuple[int, int]]:
+        """``img [B, V, 3, H, W]`` (+ ``img_past [B, P, V, 3, H, W]`` when ``in_frames = 1 + P``)
+        ``-> feats [B, V, h*w, D], (h, w)``."""
         if img.dim() != 5 or img.shape[2] != 3:
             raise ValueError(f"ImageEncoder: img must be [B, V, 3, H, W], got {tuple(img.shape)}")
         b, v = img.shape[:2]
+        if self.in_frames > 1:
+            p = self.in_frames - 1
+            if img_past is None or img_past.shape[:3] != (b, p, v) or img_past.shape[3:] != img.shape[2:]:
+                got = None if img_past is None else tuple(img_past.shape)
+                raise ValueError(f"ImageEncoder: {p} past frame(s) stacked early need img_past "
+                                 f"[B={b}, P={p}, V={v}, 3, H, W], got {got} (set data.num_past_frames={p})")
+            motion = img_past - img.unsqueeze(1)  # frame differences: a first-layer motion cue at init
+            img = torch.cat([img, motion.transpose(1, 2).flatten(2, 3)], dim=2)  # [B, V, 3(1+P), H, W]
+        elif img_past is not None:
+            raise ValueError("ImageEncoder: img_past given to a single-frame encoder (in_frames=1)")
         x = self.backbone(img.flatten(0, 1))  # [B*V, C, h, w]
         h, w = x.shape[-2:]
         x = self.proj(x.flatten(2).transpose(1, 2))  # [B*V, h*w, D]
@@ -225,11 +275,60 @@ def transformer_decoder(
     return nn.TransformerDecoder(layer, num_layers=num_layers)
 
 
+class QueryDecoderLayer(nn.Module):
+    """One post-norm decoder layer of DETR / PETR's transformer.
+
+    The learned queries are *positional* embeddings (``query_pos``): they are added to the
+    attention queries and keys, while the content stream ``tgt`` starts at zero
+    (:func:`decode_queries`). In cross-attention the keys are ``memory + memory_pos`` and the
+    values ``memory`` alone. So what a query reads is image (or token) content, not a copy of
+    its own constant embedding or of the sample-independent 3D position embedding.
+    (``nn.TransformerDecoderLayer`` with the queries as ``tgt`` and ``memory + pos`` as memory
+    keeps both constants in the residual stream; the tokens then barely depend on the image,
+    measured: std across samples 0.01 of the token scale 1.)
+
+    ``forward(tgt [N, Q, D], query_pos [N, Q, D], memory [N, M, D], memory_pos [N, M, D] | None)
+    -> [N, Q, D]``.
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int, ffn_dims: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
+        self.ffn = nn.Sequential(nn.Linear(embed_dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(ffn_dims, embed_dims))
+        self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(3))
+        self.dropouts = nn.ModuleList(nn.Dropout(dropout) for _ in range(3))
+
+    def forward(self, tgt: Tensor, query_pos: Tensor, memory: Tensor, memory_pos: Tensor | None = None) -> Tensor:
+        q = tgt + query_pos
+        tgt = self.norms[0](tgt + self.dropouts[0](self.self_attn(q, q, tgt, need_weights=False)[0]))
+        key = memory if memory_pos is None else memory + memory_pos
+        read = self.cross_attn(tgt + query_pos, key, memory, need_weights=False)[0]
+        tgt = self.norms[1](tgt + self.dropouts[1](read))
+        return self.norms[2](tgt + self.dropouts[2](self.ffn(tgt)))
+
+
+def query_decoder(embed_dims: int, num_heads: int, ffn_dims: int, dropout: float, num_layers: int) -> nn.ModuleList:
+    """``num_layers`` :class:`QueryDecoderLayer` (run them with :func:`decode_queries`)."""
+    return nn.ModuleList(QueryDecoderLayer(embed_dims, num_heads, ffn_dims, dropout) for _ in range(num_layers))
+
+
+def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memory_pos: Tensor | None = None) -> Tensor:
+    """Learned ``queries [Q, D]`` read ``memory [N, M, D]`` through ``layers``: ``-> [N, Q, D]``
+    (content stream from zero, queries as positional embeddings, DETR / PETR)."""
+    query_pos = queries.unsqueeze(0).expand(memory.shape[0], -1, -1)
+    tgt = torch.zeros_like(query_pos)
+    for layer in layers:
+        tgt = layer(tgt, query_pos, memory, memory_pos)
+    return tgt
+
+
 class LatentExtractor(nn.Module):
     """Per-actor latent state: learned view queries decoded per view from position-embedded tokens.
 
-    The memory of view ``v``'s decoder is ``feats[:, v] + position_encoder(...)[:, v]``, so each
-    view attends only to its own tokens.
+    View ``v``'s decoder (:class:`QueryDecoderLayer` x ``num_layers``) reads only that view's
+    tokens: keys ``feats[:, v] + position_encoder(...)[:, v]``, values ``feats[:, v]``.
     ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw) -> tokens [B, V*Q, D]``.
     """
 
@@ -251,7 +350,7 @@ class LatentExtractor(nn.Module):
         self.position_encoder = PositionEncoder(embed_dims, depth_bins, depth_range)
         self.view_queries = nn.Parameter(torch.randn(num_views, queries_per_view, embed_dims) * 0.02)
         self.view_decoders = nn.ModuleList(
-            transformer_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers) for _ in range(num_views)
+            query_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers) for _ in range(num_views)
         )
 
     @property
@@ -270,10 +369,7 @@ class LatentExtractor(nn.Module):
             raise ValueError(
                 f"LatentExtractor: lidar2img {tuple(lidar2img.shape)} does not match feats {tuple(feats.shape)}"
             )
-        b = feats.shape[0]
-        memory = feats + self.position_encoder(lidar2img, hw, img_hw)  # [B, V, hw, D]
-        out = [
-            dec(self.view_queries[v].unsqueeze(0).expand(b, -1, -1), memory[:, v])
-            for v, dec in enumerate(self.view_decoders)
-        ]
+        pos = self.position_encoder(lidar2img, hw, img_hw)  # [B, V, hw, D]
+        out = [decode_queries(layers, self.view_queries[v], feats[:, v], pos[:, v])
+               for v, layers in enumerate(self.view_decoders)]
         return torch.cat(out, dim=1)  # [B, V*Q, D]
