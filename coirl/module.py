@@ -21,6 +21,12 @@ pure_il         LAW: L_IL only                                il
 pure_rl         one actor by L_RL, world model by alpha L_wm  rl
 ==============  ============================================  =====================
 
+Temporal variant (``num_past_frames = P > 0``, ours; the data must load the same P):
+``temporal_fusion="early"`` (default) stacks frames T-1..T-P with frame T on the image
+channels before the backbone; ``"tokens"`` encodes every past frame and fuses the latent
+tokens with a Linear layer. Frame T-3 of the world-model loss gets its own past frames
+(``img_prev_past``), so both fusions see real motion on both frames.
+
 Every step does ONE backward of the sum of the active losses, so plain DDP
 works without ``find_unused_parameters`` tricks (REFERENCE section 5).
 """
@@ -51,6 +57,7 @@ STRATEGIES = ("decoupled", "loss_merging", "interval", "two_stage", "pure_il", "
 RL_METHODS = ("adcgs", "pggs", "ppo_lite", "cql")
 SAMPLINGS = ("step_aware", "naive")
 NAN_POLICIES = ("raise", "skip")
+TEMPORAL_FUSIONS = ("early", "tokens")
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -77,6 +84,7 @@ class CoIRLModule(pl.LightningModule):
         wm_layers: int = 2,
         critic_layers: int = 2,
         num_past_frames: int = 0,
+        temporal_fusion: str = "early",
         # planning (REFERENCE s.2)
         n_steps: int = 6,
         n_modes: int = 3,
@@ -121,6 +129,9 @@ class CoIRLModule(pl.LightningModule):
         _check_choice("rl_method", rl_method, RL_METHODS)
         _check_choice("sampling", sampling, SAMPLINGS)
         _check_choice("nan_policy", nan_policy, NAN_POLICIES)
+        _check_choice("temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)
+        if num_past_frames < 0:
+            raise ValueError(f"model.num_past_frames must be >= 0, got {num_past_frames}")
         # Evaluation options are not hyperparameters: LightningCLI re-applies a checkpoint's
         # hyperparameters over the command line, and these must stay choosable at test time.
         self.save_hyperparameters(ignore=["metric_protocol", "metric_averaging", "test_output", "log_figures"])
@@ -147,7 +158,8 @@ class CoIRLModule(pl.LightningModule):
             raise ValueError(f"model.deploy_actor={deploy_actor!r}: strategy {strategy!r} has actors {names}")
 
         self.encoder = ImageEncoder(
-            backbone=backbone, embed_dims=embed_dims, weights=backbone_weights, small_cnn_channels=tuple(small_cnn_channels)
+            backbone=backbone, embed_dims=embed_dims, weights=backbone_weights, small_cnn_channels=tuple(small_cnn_channels),
+            in_frames=1 + num_past_frames if temporal_fusion == "early" else 1,
         )
         latent = dict(
             embed_dims=embed_dims,
@@ -179,7 +191,8 @@ class CoIRLModule(pl.LightningModule):
         if rl_init_from_il and {"il", "rl"} <= set(names):
             # same starting point, so the competition's weight averaging interpolates within one basin
             self.actors["rl"].load_state_dict(self.actors["il"].state_dict())
-        self.temporal = nn.Linear(embed_dims * (num_past_frames + 1), embed_dims) if num_past_frames > 0 else None
+        self.temporal = (nn.Linear(embed_dims * (num_past_frames + 1), embed_dims)
+                         if num_past_frames > 0 and temporal_fusion == "tokens" else None)
         self.world_model = LatentWorldModel(
             embed_dims=embed_dims, n_steps=n_steps, num_layers=wm_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout
         )
@@ -214,41 +227,41 @@ class CoIRLModule(pl.LightningModule):
         """The shared encoder, run once per frame and reused by every actor.
 
         img ``[B, V, 3, H, W]`` (and ``img_past`` ``[B, P, V, 3, H, W]``) -> dict(feats
-        ``[B, V, h*w, D]``, hw, img_hw, past ``[B, P, V, h*w, D]`` or None).
+        ``[B, V, h*w, D]``, hw, img_hw, past ``[B, P, V, h*w, D]`` (token fusion) or None).
         """
-        feats, hw = self.encoder(img)
+        P = self.hparams.num_past_frames
+        if P > 0 and (img_past is None or img_past.shape[1] != P):
+            got = None if img_past is None else tuple(img_past.shape)
+            raise ValueError(f"model.num_past_frames={P} needs batches with 'img_past' of {P} frames, got {got} "
+                             "(set data.num_past_frames to the same value)")
         past = None
-        if self.temporal is not None and img_past is not None:
-            B, P = img_past.shape[:2]
+        if self.temporal is None:
+            feats, hw = self.encoder(img, img_past if P > 0 else None)
+        else:
+            feats, hw = self.encoder(img)
+            B = img_past.shape[0]
             past = self.encoder(img_past.flatten(0, 1))[0].unflatten(0, (B, P))
         return {"feats": feats, "hw": hw, "img_hw": tuple(img.shape[-2:]), "past": past}
 
     def perceive(
         self, actor: str, img: Tensor | None, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
-        static_past: bool = False, frames: dict | None = None,
+        frames: dict | None = None,
     ) -> dict:
         """One actor on one frame: latent tokens and plan.
 
         img ``[B, V, 3, H, W]`` (or ``frames`` from :meth:`encode_frames`), lidar2img
         ``[B, V, 4, 4]``, cmd ``[B, 3]`` -> dict(tokens ``[B, N_t, D]``, mu ``[B, n, 2]``,
-        sigma ``[B, n]``, modes, wp, frames). With ``num_past_frames = P`` the tokens of
-        frames T-1..T-P are fused into the current tokens (temporal variant);
-        ``static_past`` uses the current tokens as their own past instead (the T-3 frame
-        of the world-model loss, whose own past frames are not loaded).
+        sigma ``[B, n]``, modes, wp, frames). With ``num_past_frames = P`` the frames
+        T-1..T-P (``img_past [B, P, V, 3, H, W]``) enter the encoder (early fusion) or are
+        fused into the current tokens (token fusion).
         """
         if frames is None:
             frames = self.encode_frames(img, img_past)
         feats, hw, h_w = frames["feats"], frames["hw"], frames["img_hw"]
         tokens = self.actors[actor].encode(feats, hw, lidar2img, h_w)
         if self.temporal is not None:
-            P = self.hparams.num_past_frames
-            if static_past:
-                past = [tokens] * P
-            elif frames["past"] is None or frames["past"].shape[1] != P:
-                raise ValueError(f"model.num_past_frames={P} needs batches with 'img_past' of {P} frames "
-                                 "(set data.num_past_frames to the same value)")
-            else:
-                past = [self.actors[actor].encode(frames["past"][:, p], hw, lidar2img, h_w) for p in range(P)]
+            past = [self.actors[actor].encode(frames["past"][:, p], hw, lidar2img, h_w)
+                    for p in range(self.hparams.num_past_frames)]
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
         out = self.actors[actor].plan(tokens, cmd)
         out["tokens"] = tokens
@@ -269,7 +282,8 @@ class CoIRLModule(pl.LightningModule):
 
     def wm_loss(self, batch: dict, cur: dict, name: str) -> Tensor:
         """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW)."""
-        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], static_past=True)
+        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"],
+                             batch.get("img_prev_past"))
         pred = self.world_model(prev["tokens"], prev["mu"])
         return L.world_model_mse(pred, cur["tokens"].detach())
 
@@ -431,6 +445,11 @@ class CoIRLModule(pl.LightningModule):
             self.log(f"train/loss_{k}", v.detach(), batch_size=bs)
         for k, v in diag.items():
             self.log(f"train/rl/{k}", v.detach(), batch_size=bs)
+        for n, o in outs.items():
+            # representation-collapse watch: std of the latent tokens across the batch
+            # (LayerNorm scale 1); near 0 means the tokens no longer depend on the image
+            if bs > 1:
+                self.log(f"train/{n}/token_std", o["tokens"].detach().std(dim=0).mean(), batch_size=bs)
         self.log("train/skipped_nonfinite", float(self.skipped_steps), batch_size=bs)
         for i, opt in enumerate(optimizers):
             self.log(f"lr/opt{i}", opt.param_groups[-1]["lr"], batch_size=bs)

@@ -17,8 +17,9 @@ Augmentation (``augment=True``, train only): torchvision v2 ``ColorJitter``
 per view, drawn from torch's RNG, which Lightning / the DataLoader seed per
 worker from the train loader's seeded generator (deterministic for a seed).
 
-Temporal variant: ``img_past [P, V, 3, H, W]`` holds T-1..T-P, walking
-``prev_idx``; at a scene start the earliest available frame repeats.
+Temporal variant: ``img_past [P, V, 3, H, W]`` holds T-1..T-P and
+``img_prev_past`` the P frames before T-3, walking ``prev_idx``; at a scene start
+the earliest available frame repeats.
 """
 
 from __future__ import annotations
@@ -232,7 +233,8 @@ class NuScenesDataset(Dataset):
         return x.mul_(self.scale).sub_(self.shift)  # (x / 255 - mean) / std, contiguous and in place
 
     def past_indices(self, i: int) -> list[int]:
-        """Cache indices of T-1..T-P (the earliest available repeats at a scene start)."""
+        """Cache indices of the P keyframes before cache sample ``i``, newest first
+        (the earliest available repeats at a scene start)."""
         prev, out, j = self.cache.arrays["prev_idx"], [], i
         for _ in range(self.num_past_frames):
             j = int(prev[j]) if prev[j] >= 0 else j
@@ -283,6 +285,7 @@ class NuScenesDataset(Dataset):
         }
         if self.num_past_frames > 0:
             out["img_past"] = torch.stack([self.images(p) for p in self.past_indices(i)])
+            out["img_prev_past"] = torch.stack([self.images(p) for p in self.past_indices(j)])
         out.update(self.agents(i))
         return out
 
@@ -337,6 +340,7 @@ def check_batch(batch: dict, num_past_frames: int | None = None) -> None:
                                                               else 0)
     if p > 0:
         spec["img_past"] = ((b, p, V, 3, h, w), torch.float32)
+        spec["img_prev_past"] = ((b, p, V, 3, h, w), torch.float32)
     if v != V:
         raise ValueError(f"batch['img']: {v} views, expected {V}")
     expected = set(spec) | set(STRING_KEYS)

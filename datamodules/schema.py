@@ -16,6 +16,7 @@ key                    shape / dtype               meaning
 img                    [B, V, 3, H, W] float32     frame T, normalised
 img_prev               [B, V, 3, H, W] float32     frame T-3 (1.5 s earlier), world-model input
 img_past               [B, P, V, 3, H, W] float32  frames T-1..T-P (only when P > 0)
+img_prev_past          [B, P, V, 3, H, W] float32  frames T-4..T-3-P, the past of T-3 (only when P > 0)
 lidar2img              [B, V, 4, 4] float32        lidar(T) -> pixel of the resized image
 lidar2img_prev         [B, V, 4, 4] float32        lidar(T-3) -> pixel, for frame T-3
 has_prev               [B] bool                    False at scene starts (T-3 := T)

@@ -72,4 +72,5 @@ def make_batch(B: int = 2, A: int = 4, H: int = 32, W: int = 48, seed: int = 0, 
     }
     if past:
         batch["img_past"] = torch.randn(B, past, V, 3, H, W, generator=g)
+        batch["img_prev_past"] = torch.randn(B, past, V, 3, H, W, generator=g)
     return batch

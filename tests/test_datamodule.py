@@ -134,6 +134,13 @@ def test_past_frames_and_prev(root):
     b = collate([ds[0], ds[3]])
     check_batch(b, num_past_frames=2)
     assert b["img_past"].shape == (2, 2, 6, 3, SIZE[1], SIZE[0])
+    assert b["img_prev_past"].shape == (2, 2, 6, 3, SIZE[1], SIZE[0])
+    # sample 3's past is keyframes 2, 1; its T-3 (keyframe 0) has only itself as past
+    torch.testing.assert_close(b["img_past"][1, 0], ds[2]["img"])
+    torch.testing.assert_close(b["img_past"][1, 1], ds[1]["img"])
+    torch.testing.assert_close(b["img_prev"][1], ds[0]["img"])
+    torch.testing.assert_close(b["img_prev_past"][1, 0], ds[0]["img"])
+    torch.testing.assert_close(b["img_prev_past"][1, 1], ds[0]["img"])
     assert b["has_prev"].tolist() == [False, True]
     torch.testing.assert_close(b["lidar2img_prev"][1], ds[0]["lidar2img"])
     torch.testing.assert_close(b["lidar2img_prev"][0], b["lidar2img"][0])

@@ -102,18 +102,41 @@ def test_rl_methods_give_finite_losses(method):
     assert all(torch.isfinite(v) for v in losses.values()) and "act" in losses
 
 
-def test_temporal_variant_uses_past_frames():
-    m = tiny_module(num_past_frames=2)
+@pytest.mark.parametrize("fusion", ["early", "tokens"])
+def test_temporal_variant_uses_past_frames(fusion):
+    m = tiny_module(num_past_frames=2, temporal_fusion=fusion)
+    assert (m.temporal is None) == (fusion == "early")
+    assert m.encoder.in_frames == (3 if fusion == "early" else 1)
     b = make_batch(past=2)
     out = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"])
-    b2 = dict(b, img_past=b["img_past"] + 1.0)
-    out2 = m.perceive("il", b2["img"], b2["lidar2img"], b2["ego_fut_cmd"], b2["img_past"])
-    assert not torch.allclose(out["mu"], out2["mu"])
+    for p in range(2):  # each past frame changes the plan
+        shifted = b["img_past"].clone()
+        shifted[:, p] += 1.0
+        out2 = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], shifted)
+        assert not torch.allclose(out["mu"], out2["mu"])
     with pytest.raises(ValueError, match="img_past"):
         m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None)
-    # the world model's T-3 frame: its own tokens stand in for its past
-    static = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None, static_past=True)
-    assert static["mu"].shape == out["mu"].shape and not torch.allclose(static["mu"], out["mu"])
+    with pytest.raises(ValueError, match="img_past"):
+        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"][:, :1])
+    # the world model's T-3 frame is perceived with its own past frames
+    wm = m.wm_loss(b, out, "il")
+    wm2 = m.wm_loss(dict(b, img_prev_past=b["img_prev_past"] + 1.0), out, "il")
+    assert torch.isfinite(wm) and not torch.allclose(wm, wm2)
+    parts, _, _ = m.compute_losses(b, 0)
+    assert all(torch.isfinite(v) for v in parts.values())
+
+
+def test_early_fusion_keeps_loaded_weights_single_frame():
+    from coirl.model.perception import inflate_first_conv
+
+    conv = torch.nn.Conv2d(3, 8, 3, padding=1)
+    wide = inflate_first_conv(conv, 3, zero_past=True)
+    x = torch.randn(2, 3, 10, 12)
+    past = torch.randn(2, 6, 10, 12)
+    torch.testing.assert_close(wide(torch.cat([x, past], 1)), conv(x))
+    drawn = inflate_first_conv(conv, 2, zero_past=False)
+    assert drawn.in_channels == 6 and torch.equal(drawn.weight[:, :3], conv.weight)
+    assert drawn.weight[:, 3:].abs().sum() > 0
 
 
 def test_rl_actor_can_start_as_a_copy_of_the_il_actor():
