@@ -30,13 +30,15 @@ def format_table(table: dict[str, dict[str, float]], deploy: str | None = None) 
         row = table[name]
         label = ROW_NAMES.get(name, name) + (" (deployed)" if name == deploy else "")
         lines.append(f"{label:<40}" + "".join(f"{row.get(c, float('nan')):>9.3f}" for c in COLUMNS))
-    if "const_vel" in table:
+    for base, what in (("mean_cmd", "the mean trajectory per command"), ("const_vel", "constant velocity")):
+        if base not in table:
+            continue
         for name in ("il", "rl"):
             if name in table:
-                beats = table[name]["L2_avg"] < table["const_vel"]["L2_avg"]
+                beats = table[name]["L2_avg"] < table[base]["L2_avg"]
                 lines.append(
-                    f"{ROW_NAMES[name]} {'beats' if beats else 'does not beat'} constant velocity on L2 avg "
-                    f"({table[name]['L2_avg']:.3f} vs {table['const_vel']['L2_avg']:.3f} m)"
+                    f"{ROW_NAMES[name]} {'beats' if beats else 'does not beat'} {what} on L2 avg "
+                    f"({table[name]['L2_avg']:.3f} vs {table[base]['L2_avg']:.3f} m)"
                 )
     n = next(iter(table.values()), {}).get("count")
     if n is not None:
