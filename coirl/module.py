@@ -100,6 +100,7 @@ class CoIRLModule(pl.LightningModule):
         sampling: str = "step_aware",
         group_size: int = 32,
         alpha: float = 0.2,
+        wm_state_grad: bool = True,
         gamma: float = 0.5,
         beta: float = 0.005,
         rl_weight: float = 1.0,
@@ -281,10 +282,17 @@ class CoIRLModule(pl.LightningModule):
         return out
 
     def wm_loss(self, batch: dict, cur: dict, name: str) -> Tensor:
-        """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW)."""
+        """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW).
+
+        With ``wm_state_grad`` (LAW) the loss also trains the perception through the tokens
+        s_{T-3}; without it the world model reads them detached, so L_wm cannot pull the
+        tokens towards sample-independent (trivially predictable) values. tau_{T-3} is never
+        detached (REFERENCE s.1).
+        """
         prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"],
                              batch.get("img_prev_past"))
-        pred = self.world_model(prev["tokens"], prev["mu"])
+        state = prev["tokens"] if self.hparams.wm_state_grad else prev["tokens"].detach()
+        pred = self.world_model(state, prev["mu"])
         return L.world_model_mse(pred, cur["tokens"].detach())
 
     def rl_losses(self, batch: dict, cur: dict) -> tuple[dict[str, Tensor], dict[str, Tensor]]:

@@ -1,6 +1,13 @@
 # base: coirl.yaml
 # The CPU demo: full CoIRL-AD (both actors, world model, dreaming critic, competition)
 # at a small size on the synthetic demo world; trains and tests in minutes on 2 cores.
+# Two departures from the paper config, both measured on this world (see the commit):
+# - wm_state_grad false: the world model is trained by L_wm, but L_wm does not reach the
+#   perception through the T-3 tokens. With a randomly initialised small CNN it otherwise
+#   collapses the latent tokens to sample-independent values in some seeds (IL actor at
+#   the per-command mean, train/il/token_std ~0.01).
+# - rl_init_from_il true: the RL actor starts as a copy of the IL actor, so the
+#   competition's weight averaging mixes two nearby networks, not two random ones.
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
@@ -14,6 +21,8 @@ model:
   backbone_lr_mult: 1.0
   warmup_steps: 50
   group_size: 16
+  wm_state_grad: false
+  rl_init_from_il: true
 data:
   dataroot: data/synth-demo
   version: v1.0-synth

@@ -73,6 +73,17 @@ def test_world_model_loss_reaches_world_model_and_il_side_only():
     assert g == {"backbone": True, "il": True, "rl": False, "critic": False, "wm": True, "ref": False}
 
 
+@pytest.mark.parametrize("state_grad", [True, False])
+def test_world_model_loss_reaches_perception_through_the_state_only_with_wm_state_grad(state_grad):
+    m = tiny_module(wm_state_grad=state_grad)
+    with torch.no_grad():  # cut the trajectory input, so only the state path is left
+        m.world_model.fuse[0].weight[:, m.hparams.embed_dims:] = 0.0
+    b = make_batch()
+    il = m.il_losses(b, _outputs(m, b)["il"], "il")
+    g = _grads(m, il["wm"])
+    assert g["wm"] and g["backbone"] == state_grad and g["il"] == state_grad
+
+
 @pytest.mark.parametrize("strategy", ["decoupled", "loss_merging", "interval", "two_stage", "pure_il", "pure_rl"])
 def test_strategies_build_the_right_actors(strategy):
     m = tiny_module(strategy=strategy, deploy_actor="rl" if strategy == "pure_rl" else "il")

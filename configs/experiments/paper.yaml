@@ -16,6 +16,13 @@ runs:
      overlays: [configs/experiments/competition_every50.yaml]}
 longtail: {baseline: LAW, model: CoIRL-AD}
 notes: |
+  Stale: these numbers predate the fix of the query decoders (view queries and waypoint queries are
+  now positional embeddings over a zero content stream, and the 3D position embedding enters the
+  keys only, as in DETR / PETR). Before it the latent tokens barely depended on the image (std
+  across samples about 1 % of the token scale), which is why every planner below sits near the
+  per-command mean. On the demo world the fix moved the IL actor from 3.81 to 3.27 m L2 avg at the
+  same budget. The plan has not been rerun since.
+
   Budget. Model size, steps and seeds are chosen so the whole plan fits 90 minutes on 2 CPU cores:
   the demo's small CNN (D = 64) instead of Swin-T, 300 iterations of batch 8 instead of 24 epochs,
   competition every 50 iterations instead of 100. The first run's minutes include synthesising and
