@@ -525,8 +525,11 @@ class CoIRLModule(pl.LightningModule):
         if self._figure_sample is not None and self.logger is not None and hasattr(self.logger.experiment, "add_figure"):
             from coirl.viz import bev_figure
 
+            import matplotlib.pyplot as plt
+
             fig = bev_figure(self._figure_sample["batch"], self._figure_sample["plans"], index=0)
             self.logger.experiment.add_figure("val/bev", fig, global_step=self.global_step)
+            plt.close(fig)  # loggers without a real add_figure (fast_dev_run's dummy) leave it open
         self._figure_sample = None
 
     def on_test_epoch_start(self) -> None:
