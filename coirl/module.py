@@ -240,8 +240,7 @@ class CoIRLModule(pl.LightningModule):
             feats, hw = self.encoder(img, img_past if P > 0 else None)
         else:
             feats, hw = self.encoder(img)
-            B = img_past.shape[0]
-            past = self.encoder(img_past.flatten(0, 1))[0].unflatten(0, (B, P))
+            past = self.encoder(img_past.flatten(0, 1))[0].unflatten(0, (img.shape[0], P))
         return {"feats": feats, "hw": hw, "img_hw": tuple(img.shape[-2:]), "past": past}
 
     def perceive(
@@ -523,9 +522,9 @@ class CoIRLModule(pl.LightningModule):
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
         if self._figure_sample is not None and self.logger is not None and hasattr(self.logger.experiment, "add_figure"):
-            from coirl.viz import bev_figure
-
             import matplotlib.pyplot as plt
+
+            from coirl.viz import bev_figure
 
             fig = bev_figure(self._figure_sample["batch"], self._figure_sample["plans"], index=0)
             self.logger.experiment.add_figure("val/bev", fig, global_step=self.global_step)

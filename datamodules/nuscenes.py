@@ -265,9 +265,18 @@ class NuScenesDataset(Dataset):
         i = int(self.indices[k])
         a, meta = self.cache.arrays, self.cache.meta
         j = int(a["prev3_idx"][i])
+        # A keyframe needed twice (T-3 := T at a scene start, the earliest past frame
+        # repeated) is read and normalised once.
+        frames: dict[int, torch.Tensor] = {}
+
+        def views(idx: int) -> torch.Tensor:
+            if idx not in frames:
+                frames[idx] = self.images(idx)
+            return frames[idx]
+
         out = {
-            "img": self.images(i),
-            "img_prev": self.images(j),
+            "img": views(i),
+            "img_prev": views(j),
             "lidar2img": torch.from_numpy(self.lidar2img[i]),
             "lidar2img_prev": torch.from_numpy(self.lidar2img[j]),
             "has_prev": torch.tensor(bool(a["has_prev"][i])),
@@ -284,8 +293,8 @@ class NuScenesDataset(Dataset):
             "location": meta["scene_locations"][int(a["scene_idx"][i])],
         }
         if self.num_past_frames > 0:
-            out["img_past"] = torch.stack([self.images(p) for p in self.past_indices(i)])
-            out["img_prev_past"] = torch.stack([self.images(p) for p in self.past_indices(j)])
+            out["img_past"] = torch.stack([views(p) for p in self.past_indices(i)])
+            out["img_prev_past"] = torch.stack([views(p) for p in self.past_indices(j)])
         out.update(self.agents(i))
         return out
 
