@@ -8,6 +8,16 @@ averaged over ranks, are compared. With ``D = |S_il - S_rl|``:
 * ``min_gap < D < max_gap``: soft merge, ``loser = p * loser + (1 - p) * winner``;
 * ``D >= max_gap``: the loser's exchanged modules are replaced by the winner's.
 
+With ``score_on="holdout"`` the scores are not accumulated on the training
+batches but computed at each comparison on held-out train scenes
+(``--data.holdout_scenes``), both actors in eval mode: on a small world the
+training batches are seen many times, so their scores reward in-sample fit, and
+the actor that fits its training batches best (usually the RL actor, which
+optimises that very reward) wins and is merged into the IL actor even where it
+generalises worse. The held-out score is scaled by ``every_n_steps`` (``k`` times
+the mean per-sample score, what the accumulation gives for the same per-sample
+score), so ``min_gap`` and ``max_gap`` keep their meaning.
+
 Only the modules named in ``modules`` are exchanged (the release's set by
 default). The decision depends only on all-reduced scores and the arithmetic is
 deterministic, so under DDP the weights stay bit-identical on every rank.
@@ -21,6 +31,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from lightning.fabric.utilities.apply_func import move_data_to_device
 from torch import Tensor, nn
 
 from coirl.report import atomic_write_text
@@ -84,6 +95,7 @@ class Competition(pl.Callback):
         p: float = 0.5,
         modules: list[str] | None = None,
         score: str = "reward",
+        score_on: str = "train",
     ) -> None:
         if every_n_steps < 1:
             raise ValueError(f"Competition.every_n_steps={every_n_steps} must be >= 1")
@@ -91,14 +103,17 @@ class Competition(pl.Callback):
             raise ValueError(f"Competition: min_gap={min_gap} must not exceed max_gap={max_gap}")
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"Competition.p={p} must lie in [0, 1]")
-        if score not in ("reward", "release"):
-            raise ValueError(f"Competition.score={score!r} is not one of reward, release")
+        if score not in ("reward", "release", "l2"):
+            raise ValueError(f"Competition.score={score!r} is not one of reward, release, l2")
+        if score_on not in ("train", "holdout"):
+            raise ValueError(f"Competition.score_on={score_on!r} is not one of train, holdout")
         self.every_n_steps = every_n_steps
         self.min_gap = min_gap
         self.max_gap = max_gap
         self.p = p
         self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
         self.score = score
+        self.score_on = score_on
         self.acc = {"il": 0.0, "rl": 0.0}
         self.wins = {"il": 0, "rl": 0}
         self.comparisons = 0
@@ -115,15 +130,46 @@ class Competition(pl.Callback):
             a, b = exchanged_tensors(actors["il"], name), exchanged_tensors(actors["rl"], name)
             if [t.shape for t in a] != [t.shape for t in b]:
                 raise ValueError(f"Competition.modules: {name!r} has different shapes in the IL and RL actors")
+        if self.score_on == "holdout" and stage == "fit":
+            dm = trainer.datamodule
+            if dm is None or not hasattr(dm, "holdout_dataloader") or not dm.hparams.get("holdout_scenes", 0):
+                raise ValueError("Competition(score_on='holdout') needs a datamodule with held-out scenes: "
+                                 "set --data.holdout_scenes > 0")
 
     # ------------------------------------------------------------ training
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        plans = outputs["plans"]
-        for name in ("il", "rl"):
-            s = competition_score(plans[name], batch, pl_module.reward_cfg, kind=self.score)
-            self.acc[name] += float(s.mean())
+        if self.score_on == "train":
+            plans = outputs["plans"]
+            for name in ("il", "rl"):
+                s = competition_score(plans[name], batch, pl_module.reward_cfg, kind=self.score)
+                self.acc[name] += float(s.mean())
         if trainer.global_step % self.every_n_steps == 0:
+            if self.score_on == "holdout":
+                self.acc = self.holdout_scores(trainer, pl_module)
             self.compare(trainer, pl_module)
+
+    @torch.no_grad()
+    def holdout_scores(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> dict[str, float]:
+        """``every_n_steps`` x this rank's mean per-sample score of each actor's mean plan on
+        its shard of the held-out scenes, both actors in eval mode (as deployed).  Under DDP
+        :meth:`compare` averages the ranks' values (shards differ by at most one sample)."""
+        loader = trainer.datamodule.holdout_dataloader(trainer.global_rank, trainer.world_size)
+        was_training = pl_module.training
+        pl_module.eval()
+        total, n = {"il": 0.0, "rl": 0.0}, 0
+        try:
+            with trainer.strategy.precision_plugin.forward_context():
+                for batch in loader:
+                    batch = move_data_to_device(batch, pl_module.device)
+                    frames = pl_module.encode_frames(batch["img"], batch.get("img_past"))
+                    for name in ("il", "rl"):
+                        mu = pl_module.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"],
+                                                frames=frames)["mu"].float()
+                        total[name] += float(competition_score(mu, batch, pl_module.reward_cfg, kind=self.score).sum())
+                    n += batch["img"].shape[0]
+        finally:
+            pl_module.train(was_training)
+        return {k: self.every_n_steps * v / max(n, 1) for k, v in total.items()}
 
     def compare(self, trainer: pl.Trainer | None, pl_module: pl.LightningModule) -> tuple[str, str | None]:
         """Reduce the accumulated scores over ranks, decide, exchange, reset."""

@@ -33,7 +33,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 from torchdata.stateful_dataloader import StatefulDataLoader
 
 from .cache import Cache, DataError, load_cache
@@ -111,6 +111,23 @@ def select_indices(cache: Cache, splits: dict[str, list[str]], split: str, citie
                             f"({len(missing)} of {len(toks)} missing)")
         idx = np.sort(np.asarray([pos[t] for t in dict.fromkeys(toks)], np.int64))
     return idx
+
+
+def split_holdout(cache: Cache, idx: np.ndarray, n_scenes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(kept, held out) cache indices: ``n_scenes`` of the ``S`` scenes of ``idx`` (in order
+    of appearance) are held out, evenly spaced: scene positions ``(2j + 1) S // (2 n)``.
+
+    Raises:
+        DataError: ``n_scenes`` leaves no scene to train on.
+    """
+    scene_of = cache.arrays["scene_idx"][idx]
+    scenes = list(dict.fromkeys(scene_of.tolist()))
+    if n_scenes >= len(scenes):
+        raise DataError(f"--data.holdout_scenes={n_scenes} must be smaller than the train split's "
+                        f"{len(scenes)} scenes")
+    held = {scenes[(2 * j + 1) * len(scenes) // (2 * n_scenes)] for j in range(n_scenes)}
+    out = np.isin(scene_of, sorted(held))
+    return idx[~out], idx[out]
 
 
 # ----------------------------------------------------------------------------- images
@@ -397,6 +414,10 @@ class NuScenesDataModule(L.LightningDataModule):
             ``<dataroot>/<version>`` is missing.
         image_cache, image_cache_max_gb: the shared resized-image memmap.
         max_agents: keep the nearest ``max_agents`` agents per sample.
+        holdout_scenes: hold this many scenes of the train split out of training
+            (evenly spaced in split order, see :func:`split_holdout`): they form the
+            ``holdout`` set that ``Competition(score_on="holdout")`` scores the actors
+            on. 0 (default, the paper): every train scene is trained on.
         seed: train shuffling seed.
         prepare_workers: processes of the cache build (None: automatic).
     """
@@ -412,7 +433,7 @@ class NuScenesDataModule(L.LightningDataModule):
                  num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
                  synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
                  image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
-                 seed: int = 0, prepare_workers: int | None = None):
+                 holdout_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None):
         super().__init__()
         self.save_hyperparameters()
         if len(image_size) != 2 or min(image_size) < 1:
@@ -421,6 +442,8 @@ class NuScenesDataModule(L.LightningDataModule):
             raise DataError(f"--data.num_past_frames must be >= 0, got {num_past_frames}")
         if max_agents is not None and max_agents < 1:
             raise DataError(f"--data.max_agents must be >= 1 or null, got {max_agents}")
+        if holdout_scenes < 0:
+            raise DataError(f"--data.holdout_scenes must be >= 0, got {holdout_scenes}")
         self.dataroot, self.version = Path(dataroot), version
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.dataroot / "cache"
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -467,9 +490,18 @@ class NuScenesDataModule(L.LightningDataModule):
 
     # -- datasets
     def indices(self, which: str) -> np.ndarray:
-        """Cache indices of ``which`` in {train, val, test, predict}."""
+        """Cache indices of ``which`` in {train, holdout, val, test, predict}; ``train``
+        excludes the ``holdout_scenes`` held-out scenes, ``holdout`` is them."""
         hp = self.hparams
         cache = self._load()
+        if which in ("train", "holdout") and hp.holdout_scenes > 0:
+            idx = select_indices(cache, self._splits, hp.train_split, hp.train_cities, None,
+                                 option="--data.train_split")
+            train, held = split_holdout(cache, idx, hp.holdout_scenes)
+            return train if which == "train" else held
+        if which == "holdout":
+            raise DataError("the holdout set is empty: set --data.holdout_scenes > 0 "
+                            "(needed by Competition(score_on='holdout'))")
         split, cities, tokens = {
             "train": (hp.train_split, hp.train_cities, None),
             "val": (hp.val_split, hp.val_cities, hp.val_token_file),
@@ -479,7 +511,7 @@ class NuScenesDataModule(L.LightningDataModule):
         return select_indices(cache, self._splits, split, cities, tokens, option=f"--data.{which}_split")
 
     def dataset(self, which: str) -> NuScenesDataset:
-        """The dataset of ``which`` in {train, val, test, predict} (built on first use)."""
+        """The dataset of ``which`` in {train, holdout, val, test, predict} (built on first use)."""
         if which not in self._datasets:
             hp = self.hparams
             cache = self._load()
@@ -526,6 +558,13 @@ class NuScenesDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("predict", shuffle=False)
+
+    def holdout_dataloader(self, rank: int = 0, world_size: int = 1) -> DataLoader:
+        """The held-out train scenes (``holdout_scenes``), rank ``rank``'s shard of
+        ``world_size`` (samples ``rank::world_size``), in order, in the main process."""
+        ds = self.dataset("holdout")
+        return DataLoader(Subset(ds, range(rank, len(ds), world_size)), batch_size=self.hparams.batch_size,
+                          shuffle=False, num_workers=0, collate_fn=collate)
 
     # -- statistics
     def mean_trajectory_per_command(self) -> torch.Tensor:

@@ -132,3 +132,92 @@ def test_causal_mask_sets_masks_and_hparams():
     assert m.hparams["il_mask"] == "ar"
     with pytest.raises(ValueError, match="one of"):
         CausalMask(il="sideways")
+
+
+class HoldoutModule(FakeModule):
+    """FakeModule that plans: the IL actor the expert plan, the RL actor the expert plan
+    plus 1 m lateral per step; records the train/eval mode it planned in."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from coirl.rewards import RewardConfig
+
+        self.reward_cfg = RewardConfig()
+        self.modes: list[bool] = []
+
+    def encode_frames(self, img, img_past=None):
+        return {"n": img.shape[0]}
+
+    def perceive(self, actor, img, lidar2img, cmd, img_past=None, frames=None):
+        self.modes.append(self.training)
+        mu = self._batch["ego_fut_trajs"].clone()
+        if actor == "rl":
+            mu[..., 0] += 1.0
+        return {"mu": mu}
+
+
+class FakeTrainer:
+    def __init__(self, batches, module) -> None:
+        from contextlib import nullcontext
+        from types import SimpleNamespace
+
+        def loader(rank, world):
+            for b in batches:
+                module._batch = b
+                yield b
+
+        self.datamodule = SimpleNamespace(holdout_dataloader=loader, hparams={"holdout_scenes": 1})
+        self.strategy = SimpleNamespace(precision_plugin=SimpleNamespace(forward_context=nullcontext))
+        self.global_rank, self.world_size, self.global_step = 0, 1, 0
+
+    def log_dir(self):
+        return None
+
+
+def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
+    from coirl.rewards import competition_score
+    from tests.batch_factory import make_batch
+
+    m = HoldoutModule()
+    batches = [make_batch(B=3, seed=1), make_batch(B=2, seed=2)]
+    trainer = FakeTrainer(batches, m)
+    comp = Competition(every_n_steps=50, min_gap=0.0, max_gap=1e9, p=0.5, score_on="holdout")
+    comp.setup(trainer, m, "fit")
+    m.train()
+    before = {n: _snapshot(a) for n, a in m.actors.items()}
+    # training batches where the RL actor's plan is perfect and the IL actor's is 5 m off:
+    # a train-batch competition would make the RL actor win; the held-out one must not
+    train_batch = make_batch(B=2, seed=3)
+    bad = train_batch["ego_fut_trajs"] + 5.0
+    trainer.global_step = 49
+    comp.on_train_batch_end(trainer, m, {"plans": {"il": bad, "rl": train_batch["ego_fut_trajs"]}}, train_batch, 0)
+    assert comp.comparisons == 0 and comp.acc == {"il": 0.0, "rl": 0.0} and m.modes == []
+    trainer.global_step = 50
+    comp.on_train_batch_end(trainer, m, {"plans": {"il": bad, "rl": train_batch["ego_fut_trajs"]}}, train_batch, 0)
+    assert m.modes == [False] * 4 and m.training  # eval while scoring, train mode restored
+    expect = {}
+    for name, shift in (("il", 0.0), ("rl", 1.0)):
+        tot = 0.0
+        for b in batches:
+            mu = b["ego_fut_trajs"].clone()
+            mu[..., 0] += shift
+            tot += float(competition_score(mu, b, m.reward_cfg).sum())
+        expect[name] = 50 * tot / 5
+    last = comp.history[-1]
+    assert last["score_il"] == pytest.approx(expect["il"], rel=1e-6)
+    assert last["score_rl"] == pytest.approx(expect["rl"], rel=1e-6)
+    assert expect["il"] > expect["rl"] and (last["action"], last["winner"]) == ("merge", "il")
+    assert comp.wins == {"il": 1, "rl": 0}
+    for k, v in m.actors["il"].state_dict().items():  # the winner is untouched
+        assert torch.equal(v, before["il"][k]), k
+
+
+def test_competition_holdout_needs_holdout_scenes():
+    from types import SimpleNamespace
+
+    m = FakeModule()
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(holdout_dataloader=None, hparams={"holdout_scenes": 0}))
+    with pytest.raises(ValueError, match="holdout_scenes"):
+        Competition(score_on="holdout").setup(trainer, m, "fit")
+    with pytest.raises(ValueError, match="score_on"):
+        Competition(score_on="val")

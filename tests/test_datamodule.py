@@ -212,3 +212,34 @@ def test_prepare_data_synthesizes_only_when_missing(tmp_path, monkeypatch):
     dm.setup("fit")
     check_batch(next(iter(dm.train_dataloader())))
     assert (root / "cache").is_dir() and len(dm.train_dataset()) == 8
+
+
+def test_holdout_scenes_split_the_train_split(root):
+    import numpy as np
+
+    full = make_dm(root)
+    dm = make_dm(root, holdout_scenes=1)
+    cache = dm._load()
+    scene = lambda idx: sorted({cache.meta["scenes"][s] for s in cache.arrays["scene_idx"][idx]})  # noqa: E731
+    # 4 train scenes, 1 held out at position (2j + 1) * 4 // 2 = 2
+    assert scene(dm.indices("holdout")) == ["scene-0003"]
+    assert scene(dm.indices("train")) == ["scene-0001", "scene-0002", "scene-0004"]
+    assert scene(make_dm(root, holdout_scenes=2).indices("holdout")) == ["scene-0002", "scene-0004"]
+    assert sorted([*dm.indices("train"), *dm.indices("holdout")]) == sorted(full.indices("train"))
+    assert len(dm.train_dataset()) == 6 + 8 + 4 and len(dm.dataset("holdout")) == 4
+    # the mean-trajectory baseline is the mean of the samples trained on
+    a = cache.arrays
+    idx = dm.indices("train")
+    idx = idx[a["fut_valid"][idx]]
+    table = dm.mean_trajectory_per_command().numpy()
+    for c in np.unique(a["cmd"][idx]):
+        assert np.allclose(table[c], a["ego_fut_trajs"][idx][a["cmd"][idx] == c].mean(0), atol=1e-6)
+    shards = [[t for b in dm.holdout_dataloader(r, 2) for t in b["token"]] for r in range(2)]
+    assert [len(sh) for sh in shards] == [2, 2]
+    assert set(shards[0] + shards[1]) == {cache.meta["tokens"][i] for i in dm.indices("holdout")}
+    with pytest.raises(DataError, match="holdout_scenes=4 must be smaller"):
+        make_dm(root, holdout_scenes=4).indices("train")
+    with pytest.raises(DataError, match="holdout_scenes must be >= 0"):
+        make_dm(root, holdout_scenes=-1)
+    with pytest.raises(DataError, match="holdout set is empty"):
+        full.indices("holdout")

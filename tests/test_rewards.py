@@ -146,6 +146,13 @@ def test_competition_score_kinds():
     e = math.exp(-1.0)
     assert torch.allclose(reward, torch.tensor([e, e * 2 / 4]), atol=1e-6)
     assert torch.allclose(release, torch.tensor([(e + 5) / 6, 0.0]), atol=1e-6)
+    # l2: minus the mean position error over valid steps, collisions do not count
+    assert torch.allclose(competition_score(plan, batch, cfg, kind="l2"), torch.tensor([-1.0, -1.0]), atol=1e-6)
+    drift = expert.clone()
+    drift[..., 0] = 1.0  # position errors 1, 2, ..., 6 m
+    assert torch.allclose(competition_score(drift, batch, cfg, kind="l2"), torch.tensor([-3.5, -2.5]), atol=1e-6)
+    with pytest.raises(ValueError, match="'l2'"):
+        competition_score(plan, batch, cfg, kind="col")
 
 
 def test_bad_config_and_batch_errors():

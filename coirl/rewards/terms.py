@@ -228,7 +228,12 @@ def competition_score(traj: Tensor, batch: dict, cfg: RewardConfig | None = None
         kind: ``"reward"`` (**Decision**, REFERENCE section 2): mean over valid
             steps of the training reward; ``"release"``: (no collision at any
             valid step) x mean over valid steps of exp(-||d_t - d_t^e||) on
-            displacements, the collision term configured as in ``cfg``.
+            displacements, the collision term configured as in ``cfg``;
+            ``"l2"`` (ours, not the paper's): minus the mean over valid steps of
+            the position error ||p_t - p_t^e|| in metres, the planning metric's L2.
+            exp(-||p_t - p_t^e||) saturates for errors of metres, so the reward
+            score favours a plan precise on some samples and far off on others;
+            ``"l2"`` ranks the actors as the evaluation's L2 does.
 
     Returns:
         ``[B]`` scores (0 for samples without any valid step).
@@ -255,4 +260,7 @@ def competition_score(traj: Tensor, batch: dict, cfg: RewardConfig | None = None
             collided = ((1.0 - free) * mask).sum(dim=-1) > 0
             score = score * (~collided).to(traj.dtype)
         return score
-    raise ValueError(f"competition_score: kind must be 'reward' or 'release', got {kind!r}")
+    if kind == "l2":
+        err = (traj.cumsum(dim=-2) - batch["ego_fut_trajs"].to(traj).cumsum(dim=-2)).norm(dim=-1)
+        return -(err * mask).sum(dim=-1) / denom
+    raise ValueError(f"competition_score: kind must be 'reward', 'release' or 'l2', got {kind!r}")
