@@ -1,13 +1,22 @@
 # base: coirl.yaml
 # The CPU demo: full CoIRL-AD (both actors, world model, dreaming critic, competition)
 # at a small size on the synthetic demo world; trains and tests in minutes on 2 cores.
-# Two departures from the paper config, both measured on this world (see the commit):
+# Departures from the paper config, each measured on this world (see the commits):
 # - wm_state_grad false: the world model is trained by L_wm, but L_wm does not reach the
 #   perception through the T-3 tokens. With a randomly initialised small CNN it otherwise
 #   collapses the latent tokens to sample-independent values in some seeds (IL actor at
 #   the per-command mean, train/il/token_std ~0.01).
 # - rl_init_from_il true: the RL actor starts as a copy of the IL actor, so the
 #   competition's weight averaging mixes two nearby networks, not two random ones.
+# - the competition ranks the actors by position L2 (score l2) on 3 held-out train
+#   scenes (holdout_scenes, score_on holdout), not by the reward on the training
+#   batches. With 24 train scenes seen ~6 times each, the training-batch score
+#   rewards in-sample fit; and the reward's exp(-||p - p_e||) saturates for errors
+#   of metres, so it preferred the RL actor even on held-out scenes where the RL
+#   actor's L2 was 0.5 m worse, and every merge moved the IL actor away from the data.
+# - group_size 8 and a 1-layer world model: the imagination of the dreaming critic
+#   (world model on K x G = 6 x G imagined states per sample) was the largest forward
+#   cost; this keeps the demo inside 10 minutes on 2 cores (0.61 -> ~0.5 s/iteration).
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
@@ -20,7 +29,8 @@ model:
   lr: 1.0e-03
   backbone_lr_mult: 1.0
   warmup_steps: 50
-  group_size: 16
+  group_size: 8
+  wm_layers: 1
   wm_state_grad: false
   rl_init_from_il: true
 data:
@@ -30,6 +40,7 @@ data:
   synth_preset: demo
   image_size: [192, 112]
   augment: false
+  holdout_scenes: 3
   batch_size: 8
   num_workers: 2
 trainer:
@@ -43,9 +54,26 @@ trainer:
     init_args:
       save_dir: runs
       name: demo
-  callbacks+:
+  callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         save_last: true
         every_n_train_steps: 200
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: coirl.callbacks.EMACritic
+      init_args:
+        decay: 0.9
+    - class_path: coirl.callbacks.Competition
+      init_args:
+        every_n_steps: 100
+        min_gap: 1.0
+        max_gap: 10.0
+        p: 0.5
+        score: l2
+        score_on: holdout
+    - class_path: coirl.callbacks.CompetitionDiagnostics
+      init_args:
+        every_n_steps: 10
 test_after_fit: true

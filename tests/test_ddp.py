@@ -49,3 +49,20 @@ def test_ddp_competition_keeps_ranks_identical(tiny_world, tmp_path):
     assert len(keys) >= 16
     for k in keys:
         assert ddp_val[k] == pytest.approx(single_val[k], rel=1e-5, abs=1e-6), k
+
+
+@pytest.mark.timeout(600)
+def test_ddp_holdout_competition_scores_shards_and_keeps_ranks_identical(tiny_world, tmp_path):
+    pl.seed_everything(0)
+    model = CoIRLModule(**TINY, warmup_steps=2)
+    digests = tmp_path / "digests.json"
+    comp = Competition(every_n_steps=1, min_gap=-1.0, max_gap=1e9, p=0.5, score="l2", score_on="holdout")
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), batch_size=2, holdout_scenes=1)
+    trainer = _trainer(2, root=str(tmp_path), max_steps=2, limit_val_batches=0,
+                       callbacks=[EMACritic(), comp, RankDigests(str(digests))])
+    trainer.fit(model, datamodule=dm)
+    ranks = json.loads(digests.read_text())
+    assert ranks[0]["comparisons"] == ranks[1]["comparisons"] == 2
+    assert ranks[0]["history"] == ranks[1]["history"]  # decided on the all-reduced shard scores
+    assert all(h["score_il"] < 0 and h["score_rl"] < 0 and h["action"] == "merge" for h in ranks[0]["history"])
+    assert ranks[0]["digest"] == ranks[1]["digest"], "weights differ across ranks"
