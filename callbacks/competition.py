@@ -161,11 +161,10 @@ class Competition(pl.Callback):
             with trainer.strategy.precision_plugin.forward_context():
                 for batch in loader:
                     batch = move_data_to_device(batch, pl_module.device)
-                    frames = pl_module.encode_frames(batch["img"], batch.get("img_past"))
-                    for name in ("il", "rl"):
-                        mu = pl_module.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"],
-                                                frames=frames)["mu"].float()
-                        total[name] += float(competition_score(mu, batch, pl_module.reward_cfg, kind=self.score).sum())
+                    plans = pl_module.actor_plans(batch)
+                    for name in total:
+                        s = competition_score(plans[name].float(), batch, pl_module.reward_cfg, kind=self.score)
+                        total[name] += float(s.sum())
                     n += batch["img"].shape[0]
         finally:
             pl_module.train(was_training)

@@ -469,13 +469,16 @@ class CoIRLModule(pl.LightningModule):
         }
 
     # ------------------------------------------------------------ evaluation
+    def actor_plans(self, batch: dict) -> dict[str, Tensor]:
+        """Every actor's mean plan ``[B, n, 2]`` on frame T, the encoder run once."""
+        frames = self.encode_frames(batch["img"], batch.get("img_past"))
+        return {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)["mu"]
+                for name in self.actors}
+
     def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> tuple[dict[str, Tensor], dict[str, dict]]:
         """Plans of every actor and baseline, ``[B, n, 2]`` each, and their per-sample errors
         (computed once: the raster protocol is the costly part of evaluation)."""
-        plans: dict[str, Tensor] = {}
-        frames = self.encode_frames(batch["img"], batch.get("img_past"))
-        for name in self.actors:
-            plans[name] = self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)["mu"]
+        plans = self.actor_plans(batch)
         plans["const_vel"] = constant_velocity(batch["ego_his_trajs"], self.hparams.n_steps)
         plans["mean_cmd"] = mean_per_command(batch["ego_fut_cmd"], self.mean_traj_table)
         errors = {name: planning_errors(p, batch, protocol=self.metric_protocol) for name, p in plans.items()}

@@ -494,21 +494,21 @@ class NuScenesDataModule(L.LightningDataModule):
         excludes the ``holdout_scenes`` held-out scenes, ``holdout`` is them."""
         hp = self.hparams
         cache = self._load()
-        if which in ("train", "holdout") and hp.holdout_scenes > 0:
-            idx = select_indices(cache, self._splits, hp.train_split, hp.train_cities, None,
-                                 option="--data.train_split")
-            train, held = split_holdout(cache, idx, hp.holdout_scenes)
-            return train if which == "train" else held
-        if which == "holdout":
+        if which == "holdout" and hp.holdout_scenes == 0:
             raise DataError("the holdout set is empty: set --data.holdout_scenes > 0 "
                             "(needed by Competition(score_on='holdout'))")
+        key = "train" if which == "holdout" else which
         split, cities, tokens = {
             "train": (hp.train_split, hp.train_cities, None),
             "val": (hp.val_split, hp.val_cities, hp.val_token_file),
             "test": (hp.test_split, hp.test_cities, hp.token_file),
             "predict": (hp.predict_split or hp.test_split, hp.test_cities, None),
-        }[which]
-        return select_indices(cache, self._splits, split, cities, tokens, option=f"--data.{which}_split")
+        }[key]
+        idx = select_indices(cache, self._splits, split, cities, tokens, option=f"--data.{key}_split")
+        if key == "train" and hp.holdout_scenes > 0:
+            train, held = split_holdout(cache, idx, hp.holdout_scenes)
+            return held if which == "holdout" else train
+        return idx
 
     def dataset(self, which: str) -> NuScenesDataset:
         """The dataset of ``which`` in {train, holdout, val, test, predict} (built on first use)."""

@@ -145,6 +145,10 @@ class HoldoutModule(FakeModule):
         self.reward_cfg = RewardConfig()
         self.modes: list[bool] = []
 
+    from coirl.module import CoIRLModule
+
+    actor_plans = CoIRLModule.actor_plans  # the real method over the fake encoder and actors
+
     def encode_frames(self, img, img_past=None):
         return {"n": img.shape[0]}
 

@@ -24,7 +24,8 @@ from torch import Tensor
 
 from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE
 from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
-from coirl.rewards.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_overlap, ego_boxes_from_plan
+from coirl.rewards.geometry import (EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_overlap, ego_boxes_from_plan,
+                                   position_errors)
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3)
 STEPS_PER_S: int = 2
@@ -84,7 +85,7 @@ def planning_errors(pred: Tensor, batch: dict, protocol: str = "raster") -> dict
     if pred.dim() != 3 or pred.shape != gt.shape:
         raise ValueError(f"planning_errors: pred must be [B, n, 2] like ego_fut_trajs {tuple(gt.shape)}, got {tuple(pred.shape)}")
     positions, positions_e = pred.cumsum(dim=1), gt.cumsum(dim=1)
-    l2 = (positions - positions_e).norm(dim=-1)
+    l2 = position_errors(pred, gt)
     active = eval_agent_mask(batch).to(pred.device)
     boxes = batch["agent_fut_boxes"]
     if protocol == "raster":

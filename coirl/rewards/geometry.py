@@ -160,6 +160,12 @@ def boxes_overlap(a: Tensor, b: Tensor, eps: float = OVERLAP_EPS, prefilter: boo
     return ~_sat_separated(a, b, eps)
 
 
+def position_errors(pred: Tensor, expert: Tensor) -> Tensor:
+    """``[..., n]`` Euclidean error of the cumulative positions of two per-step
+    displacement sequences ``[..., n, 2]`` (the planning metric's L2)."""
+    return (pred.cumsum(dim=-2) - expert.cumsum(dim=-2)).norm(dim=-1)
+
+
 def plan_headings(displacements: Tensor, still_eps: float = 1e-2) -> Tensor:
     """Heading of each planned step, ``atan2(dy, dx)`` of its displacement.
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev
+from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev, position_errors
 
 _BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
 
@@ -261,6 +261,6 @@ def competition_score(traj: Tensor, batch: dict, cfg: RewardConfig | None = None
             score = score * (~collided).to(traj.dtype)
         return score
     if kind == "l2":
-        err = (traj.cumsum(dim=-2) - batch["ego_fut_trajs"].to(traj).cumsum(dim=-2)).norm(dim=-1)
+        err = position_errors(traj, batch["ego_fut_trajs"].to(traj))
         return -(err * mask).sum(dim=-1) / denom
     raise ValueError(f"competition_score: kind must be 'reward', 'release' or 'l2', got {kind!r}")
