@@ -16,7 +16,8 @@
 #   actor's L2 was 0.5 m worse, and every merge moved the IL actor away from the data.
 # - group_size 8 and a 1-layer world model: the imagination of the dreaming critic
 #   (world model on K x G = 6 x G imagined states per sample) was the largest forward
-#   cost; this keeps the demo inside 10 minutes on 2 cores (0.61 -> ~0.5 s/iteration).
+#   cost (0.127 s of a 0.61 s step); 600 iterations, world on disk: 7 min 36 s -> 6 min 35 s,
+#   8 min 01 s from an empty data root, inside the 10 minutes on 2 cores.
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
