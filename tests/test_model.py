@@ -177,8 +177,11 @@ def test_latent_tokens_carry_the_image_at_init() -> None:
     tokens = lat(feats, (6, 10), make_lidar2img(8), IMG_HW)
     assert tokens.std(dim=0).mean() > 0.5
     actor = Actor(D, num_heads=4, ffn_dims=64, dropout=0.0, latent=dict(LATENT)).eval()
-    wp = actor.waypoints(tokens)
-    assert wp.std(dim=0).mean() > 0.3
+    wp = actor.waypoints(tokens)  # [B, n, D]
+    assert wp.std(dim=0).mean() > 0.15  # the waypoint features still carry the image
+    # ... and each step its own identity (content from the queries): with the content stream
+    # from zero all six came out equal, std across the steps 0.000, measured 0.86 now
+    assert wp.std(dim=1).mean() > 0.5
 
 
 def test_actor_forward_shapes_cmd_selection_and_gradients() -> None:

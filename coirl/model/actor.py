@@ -78,7 +78,7 @@ class Actor(nn.Module):
         if latent_kwargs["embed_dims"] != embed_dims:
             raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
         self.latent = LatentExtractor(**latent_kwargs)
-        self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims) * 0.02)
+        self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims))  # N(0, 1), as nn.Embedding
         self.waypoint_decoder = query_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
         self.waypoint_attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
         self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
@@ -100,8 +100,14 @@ class Actor(nn.Module):
         return self.latent(feats, hw, lidar2img, img_hw)
 
     def waypoints(self, tokens: Tensor) -> Tensor:
-        """Waypoint features ``s_w = CrossAttn(Q_w, s, s)``: ``tokens [B, N_t, D] -> [B, n, D]``."""
-        return decode_queries(self.waypoint_decoder, self.waypoint_queries, tokens)
+        """Waypoint features ``s_w = CrossAttn(Q_w, s, s)``: ``tokens [B, N_t, D] -> [B, n, D]``.
+
+        The content stream starts from the waypoint queries (LAW's decoder takes them as
+        ``tgt``), so step i's feature knows it is step i. Started from zero, all n features
+        read nearly the same tokens and came out equal (measured: std across the steps 0.000
+        at initialisation), and the planning head gave every step the same displacement.
+        """
+        return decode_queries(self.waypoint_decoder, self.waypoint_queries, tokens, content_from_queries=True)
 
     def refine(self, wp: Tensor) -> Tensor:
         """Backward-planning / AR self-attention over ``wp [B, n, D]`` (output replaces it); identity for ``"none"``."""

@@ -314,11 +314,17 @@ def query_decoder(embed_dims: int, num_heads: int, ffn_dims: int, dropout: float
     return nn.ModuleList(QueryDecoderLayer(embed_dims, num_heads, ffn_dims, dropout) for _ in range(num_layers))
 
 
-def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memory_pos: Tensor | None = None) -> Tensor:
-    """Learned ``queries [Q, D]`` read ``memory [N, M, D]`` through ``layers``: ``-> [N, Q, D]``
-    (content stream from zero, queries as positional embeddings, DETR / PETR)."""
+def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memory_pos: Tensor | None = None,
+                   content_from_queries: bool = False) -> Tensor:
+    """Learned ``queries [Q, D]`` read ``memory [N, M, D]`` through ``layers``: ``-> [N, Q, D]``.
+
+    The queries are positional embeddings (DETR / PETR). The content stream starts from
+    zero (default: what a query outputs is what it read), or from the queries themselves
+    (``content_from_queries``: each output keeps its query's identity in the residual
+    stream, as LAW's waypoint decoder does with the waypoint queries as ``tgt``).
+    """
     query_pos = queries.unsqueeze(0).expand(memory.shape[0], -1, -1)
-    tgt = torch.zeros_like(query_pos)
+    tgt = query_pos if content_from_queries else torch.zeros_like(query_pos)
     for layer in layers:
         tgt = layer(tgt, query_pos, memory, memory_pos)
     return tgt
