@@ -58,6 +58,7 @@ RL_METHODS = ("adcgs", "pggs", "ppo_lite", "cql")
 SAMPLINGS = ("step_aware", "naive")
 NAN_POLICIES = ("raise", "skip")
 TEMPORAL_FUSIONS = ("early", "tokens")
+PLAN_ANCHORS = ("none", "mean")
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -92,6 +93,7 @@ class CoIRLModule(pl.LightningModule):
         rl_mask: str = "inverse",
         sigma_min: float = 0.2,
         sigma_max: float = 5.0,
+        plan_anchor: str = "none",
         # integration and RL (paper s.3.3-3.4, Appendix)
         strategy: str = "decoupled",
         rl_start_step: int = 0,
@@ -131,6 +133,7 @@ class CoIRLModule(pl.LightningModule):
         _check_choice("sampling", sampling, SAMPLINGS)
         _check_choice("nan_policy", nan_policy, NAN_POLICIES)
         _check_choice("temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)
+        _check_choice("plan_anchor", plan_anchor, PLAN_ANCHORS)
         if num_past_frames < 0:
             raise ValueError(f"model.num_past_frames must be >= 0, got {num_past_frames}")
         # Evaluation options are not hyperparameters: LightningCLI re-applies a checkpoint's
@@ -579,9 +582,22 @@ class CoIRLModule(pl.LightningModule):
         self._load_mean_table()
 
     def _load_mean_table(self) -> None:
+        """Fill ``mean_traj_table [3, n, 2]`` from the datamodule's training split (once; a
+        checkpoint restores it) and, with ``plan_anchor="mean"``, every actor's ``anchor``."""
         dm = getattr(self.trainer, "datamodule", None)
         if dm is not None and hasattr(dm, "mean_trajectory_per_command") and not bool(self.mean_traj_table.any()):
             self.mean_traj_table.copy_(dm.mean_trajectory_per_command().to(self.mean_traj_table))
+            if self.hparams.plan_anchor == "mean":
+                self.set_plan_anchor(self.mean_traj_table)
+
+    def set_plan_anchor(self, table: Tensor) -> None:
+        """Copy ``table [n_modes, n, 2]`` (displacements per command) into every actor's ``anchor``."""
+        actors = [*self.actors.values()] + ([self.behaviour_actor] if self.behaviour_actor is not None else [])
+        for actor in actors:
+            if table.shape != actor.anchor.shape:
+                raise ValueError(f"model.plan_anchor: table of shape {tuple(table.shape)}, the actors' anchors "
+                                 f"are {tuple(actor.anchor.shape)}")
+            actor.anchor.copy_(table.to(actor.anchor))
 
     def configure_optimizers(self):
         hp = self.hparams

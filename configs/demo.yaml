@@ -14,6 +14,11 @@
 #   rewards in-sample fit; and the reward's exp(-||p - p_e||) saturates for errors
 #   of metres, so it preferred the RL actor even on held-out scenes where the RL
 #   actor's L2 was 0.5 m worse, and every merge moved the IL actor away from the data.
+# - plan_anchor mean: both actors' planning heads output a residual to the training set's
+#   mean trajectory per command, so the planners start at that baseline instead of at a
+#   random trajectory (val L2 avg at iteration 200 was 3.8-4.1 m in every seed, the mean
+#   3.73 m); measured on the seeds that did not beat the mean (3, 5): 3.846 -> 3.782 and
+#   3.862 -> 3.772 m.
 # - group_size 8 and a 1-layer world model: the imagination of the dreaming critic
 #   (world model on K x G = 6 x G imagined states per sample) was the largest forward
 #   cost (0.127 s of a 0.61 s step); 600 iterations, world on disk: 7 min 36 s -> 6 min 35 s,
@@ -34,6 +39,7 @@ model:
   wm_layers: 1
   wm_state_grad: false
   rl_init_from_il: true
+  plan_anchor: mean
 data:
   dataroot: data/synth-demo
   version: v1.0-synth

@@ -156,3 +156,47 @@ def test_rl_actor_can_start_as_a_copy_of_the_il_actor():
     assert all(torch.equal(il[k], rl[k]) for k in il)
     m2 = tiny_module()
     assert not torch.equal(m2.actors["il"].planning_head[0].weight, m2.actors["rl"].planning_head[0].weight)
+
+
+class _MeanTableDM:
+    """Stands in for the datamodule: only the training set's mean table [3, n, 2]."""
+
+    def __init__(self, table: torch.Tensor) -> None:
+        self.table = table
+
+    def mean_trajectory_per_command(self) -> torch.Tensor:
+        return self.table
+
+
+def _attach(m: CoIRLModule, dm) -> None:
+    from types import SimpleNamespace
+
+    m._trainer = SimpleNamespace(datamodule=dm)  # what _load_mean_table reads of the trainer
+
+
+@pytest.mark.parametrize("anchor", ["none", "mean"])
+def test_plan_anchor_offsets_every_mode_by_the_mean_table(anchor):
+    m = tiny_module(plan_anchor=anchor, rl_method="ppo_lite").eval()
+    b = make_batch()
+    before = {n: m.perceive(n, b["img"], b["lidar2img"], b["ego_fut_cmd"])["modes"] for n in m.actors}
+    table = torch.arange(36, dtype=torch.float32).reshape(3, 6, 2) / 10.0
+    _attach(m, _MeanTableDM(table))
+    m._load_mean_table()
+    assert torch.equal(m.mean_traj_table, table)
+    want = table if anchor == "mean" else torch.zeros(3, 6, 2)
+    for n, actor in [*m.actors.items(), ("behaviour", m.behaviour_actor)]:
+        assert torch.equal(actor.anchor, want), n
+    for n in m.actors:  # the head's output is unchanged; the anchor is added to every mode
+        after = m.perceive(n, b["img"], b["lidar2img"], b["ego_fut_cmd"])["modes"]
+        torch.testing.assert_close(after - before[n], want.expand_as(after))
+    # a checkpoint carries the anchors; the table is not loaded twice
+    m2 = tiny_module(plan_anchor=anchor, rl_method="ppo_lite")
+    m2.load_state_dict(m.state_dict())
+    _attach(m2, _MeanTableDM(table + 1.0))
+    m2._load_mean_table()
+    assert torch.equal(m2.actors["il"].anchor, want) and torch.equal(m2.mean_traj_table, table)
+
+
+def test_plan_anchor_bad_value_is_clear_error():
+    with pytest.raises(ValueError, match="model.plan_anchor='median'"):
+        tiny_module(plan_anchor="median")

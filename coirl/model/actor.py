@@ -51,6 +51,11 @@ class Actor(nn.Module):
     ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw, cmd [B, n_modes])`` returns
     ``dict(mu [B, n, 2], sigma [B, n], modes [B, n_modes, n, 2], wp [B, n, D], tokens [B, N_t, D])``;
     ``mu`` are the per-step displacements of the commanded mode.
+
+    Every mode's displacements are the planning head's output plus the buffer
+    ``anchor [n_modes, n, 2]``: zeros by default (the paper's head), or a fixed trajectory
+    per command set by the owner (``CoIRLModule(plan_anchor="mean")`` copies the training
+    set's mean trajectory per command there, so the head learns a residual to it).
     """
 
     def __init__(
@@ -83,6 +88,7 @@ class Actor(nn.Module):
         self.waypoint_attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
         self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
         self.stochastic_head = mlp([embed_dims, embed_dims, 1])
+        self.register_buffer("anchor", torch.zeros(n_modes, n_steps, 2))
         self.mask = "none"
         self.set_mask(mask)
 
@@ -123,6 +129,7 @@ class Actor(nn.Module):
         if cmd.dim() != 2 or cmd.shape != (b, self.n_modes):
             raise ValueError(f"Actor: cmd must be one-hot [B={b}, {self.n_modes}], got {tuple(cmd.shape)}")
         modes = self.planning_head(wp).reshape(b, n, self.n_modes, 2).permute(0, 2, 1, 3)  # [B, M, n, 2]
+        modes = modes + self.anchor.to(modes.dtype)
         idx = cmd.argmax(dim=-1)
         mu = modes[torch.arange(b, device=wp.device), idx]  # [B, n, 2]
         sigma = F.softplus(self.stochastic_head(wp).squeeze(-1)).clamp(self.sigma_min, self.sigma_max)
