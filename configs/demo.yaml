@@ -14,15 +14,13 @@
 #   rewards in-sample fit; and the reward's exp(-||p - p_e||) saturates for errors
 #   of metres, so it preferred the RL actor even on held-out scenes where the RL
 #   actor's L2 was 0.5 m worse, and every merge moved the IL actor away from the data.
-# - plan_anchor mean: both actors' planning heads output a residual to the training set's
-#   mean trajectory per command, so the planners start at that baseline instead of at a
-#   random trajectory (val L2 avg at iteration 200 was 3.8-4.1 m in every seed, the mean
-#   3.73 m); measured on the seeds that did not beat the mean (3, 5): 3.846 -> 3.782 and
-#   3.862 -> 3.772 m.
 # - group_size 8 and a 1-layer world model: the imagination of the dreaming critic
 #   (world model on K x G = 6 x G imagined states per sample) was the largest forward
 #   cost (0.127 s of a 0.61 s step); 600 iterations, world on disk: 7 min 36 s -> 6 min 35 s,
 #   8 min 01 s from an empty data root, inside the 10 minutes on 2 cores.
+# Not used: model.plan_anchor mean (planning heads as residuals to the per-command mean).
+#   Over seeds 0, 1, 3, 5 it beat the mean in 2 of 4 (3.682 / 3.777 / 3.725 / 3.766 m);
+#   without it seeds 0-3 beat it in 3 of 4.
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
@@ -39,7 +37,6 @@ model:
   wm_layers: 1
   wm_state_grad: false
   rl_init_from_il: true
-  plan_anchor: mean
 data:
   dataroot: data/synth-demo
   version: v1.0-synth
