@@ -20,7 +20,7 @@
 #   8 min 01 s from an empty data root, inside the 10 minutes on 2 cores.
 # Not used: model.plan_anchor mean (planning heads as residuals to the per-command mean).
 #   Over seeds 0, 1, 3, 5 it beat the mean in 2 of 4 (3.682 / 3.777 / 3.725 / 3.766 m);
-#   without it seeds 0-3 beat it in 3 of 4.
+#   without it seeds 0-6 beat it in 6 of 7.
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
