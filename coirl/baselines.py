@@ -5,7 +5,6 @@ Both return per-step displacements ``[B, n, 2]`` in the lidar frame.
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 
@@ -21,17 +20,3 @@ def mean_per_command(cmd: Tensor, table: Tensor) -> Tensor:
     """
     return table[cmd.argmax(-1)]
 
-
-def mean_trajectory_table(trajs: Tensor, masks: Tensor, cmds: Tensor) -> Tensor:
-    """Per-command mean of expert displacements over fut_valid samples.
-
-    trajs ``[N, n, 2]``, masks ``[N, n]``, cmds ``[N, 3]`` -> ``[3, n, 2]`` (zeros for an unseen command).
-    """
-    out = torch.zeros(3, trajs.shape[1], 2, dtype=trajs.dtype)
-    valid = masks.all(-1)
-    idx = cmds.argmax(-1)
-    for c in range(3):
-        sel = valid & (idx == c)
-        if sel.any():
-            out[c] = trajs[sel].mean(0)
-    return out

@@ -134,6 +134,8 @@ class CoIRLModule(pl.LightningModule):
         _check_choice("nan_policy", nan_policy, NAN_POLICIES)
         _check_choice("temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)
         _check_choice("plan_anchor", plan_anchor, PLAN_ANCHORS)
+        if plan_anchor == "mean" and n_modes != 3:
+            raise ValueError(f"model.plan_anchor='mean' needs n_modes=3 (one mean trajectory per command), got {n_modes}")
         if num_past_frames < 0:
             raise ValueError(f"model.num_past_frames must be >= 0, got {num_past_frames}")
         # Evaluation options are not hyperparameters: LightningCLI re-applies a checkpoint's
@@ -591,13 +593,10 @@ class CoIRLModule(pl.LightningModule):
                 self.set_plan_anchor(self.mean_traj_table)
 
     def set_plan_anchor(self, table: Tensor) -> None:
-        """Copy ``table [n_modes, n, 2]`` (displacements per command) into every actor's ``anchor``."""
+        """Copy ``table [3, n, 2]`` (displacements per command) into every actor's ``anchor``."""
         actors = [*self.actors.values()] + ([self.behaviour_actor] if self.behaviour_actor is not None else [])
         for actor in actors:
-            if table.shape != actor.anchor.shape:
-                raise ValueError(f"model.plan_anchor: table of shape {tuple(table.shape)}, the actors' anchors "
-                                 f"are {tuple(actor.anchor.shape)}")
-            actor.anchor.copy_(table.to(actor.anchor))
+            actor.anchor.copy_(table)
 
     def configure_optimizers(self):
         hp = self.hparams

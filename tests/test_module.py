@@ -200,3 +200,5 @@ def test_plan_anchor_offsets_every_mode_by_the_mean_table(anchor):
 def test_plan_anchor_bad_value_is_clear_error():
     with pytest.raises(ValueError, match="model.plan_anchor='median'"):
         tiny_module(plan_anchor="median")
+    with pytest.raises(ValueError, match="needs n_modes=3"):
+        tiny_module(plan_anchor="mean", n_modes=2)
