@@ -18,6 +18,13 @@
 #   (world model on K x G = 6 x G imagined states per sample) was the largest forward
 #   cost (0.127 s of a 0.61 s step); 600 iterations, world on disk: 7 min 36 s -> 6 min 35 s,
 #   8 min 01 s from an empty data root, inside the 10 minutes on 2 cores.
+# - num_past_frames 1 (the temporal variant, early fusion; model and data): frame T-1
+#   (0.5 s earlier) is stacked with frame T on the image channels, so the planner can read
+#   the ego's motion from the images (still no ego-status input). The synthetic world gives
+#   a single image little to read the speed from. Seeds 0-6, IL actor val L2 avg:
+#   3.275 / 3.061 / 3.804 / 3.525 / 3.584 / 3.641 / 3.129 m (single frame: 3.715 / 3.466 /
+#   4.041 / 3.638 / 3.678 / 3.285 / 3.142 m; per-command mean 3.733 m). Costs ~50 s of
+#   the 600 iterations (7 min 30 s with the world on disk).
 # Not used: model.plan_anchor mean (planning heads as residuals to the per-command mean).
 #   Over seeds 0, 1, 3, 5 it beat the mean in 2 of 4 (3.682 / 3.777 / 3.725 / 3.766 m);
 #   without it seeds 0-6 beat it in 6 of 7.
@@ -37,6 +44,7 @@ model:
   wm_layers: 1
   wm_state_grad: false
   rl_init_from_il: true
+  num_past_frames: 1
 data:
   dataroot: data/synth-demo
   version: v1.0-synth
@@ -45,6 +53,7 @@ data:
   image_size: [192, 112]
   augment: false
   holdout_scenes: 3
+  num_past_frames: 1
   batch_size: 8
   num_workers: 2
 trainer:
