@@ -17,17 +17,18 @@
 # - group_size 8 and a 1-layer world model: the imagination of the dreaming critic
 #   (world model on K x G = 6 x G imagined states per sample) was the largest forward
 #   cost (0.127 s of a 0.61 s step); 600 iterations, world on disk: 7 min 36 s -> 6 min 35 s,
-#   8 min 01 s from an empty data root, inside the 10 minutes on 2 cores.
+#   8 min 01 s from an empty data root (single frame), inside the 10 minutes on 2 cores.
 # - num_past_frames 1 (the temporal variant, early fusion; model and data): frame T-1
 #   (0.5 s earlier) is stacked with frame T on the image channels, so the planner can read
 #   the ego's motion from the images (still no ego-status input). The synthetic world gives
 #   a single image little to read the speed from. Seeds 0-6, IL actor val L2 avg:
 #   3.275 / 3.061 / 3.804 / 3.525 / 3.584 / 3.641 / 3.129 m (single frame: 3.715 / 3.466 /
-#   4.041 / 3.638 / 3.678 / 3.285 / 3.142 m; per-command mean 3.733 m). Costs ~50 s of
-#   the 600 iterations (7 min 30 s with the world on disk).
+#   4.041 / 3.638 / 3.678 / 3.285 / 3.142 m; per-command mean 3.733 m); seeds 7-9: 3.474 /
+#   3.726 / 3.469 m, so 9 of 10 seeds beat the mean (seed 8 by 0.007 m). Costs ~50 s of
+#   the 600 iterations (7 min 30 s with the world on disk, 8 min 55 s from an empty root).
 # Not used: model.plan_anchor mean (planning heads as residuals to the per-command mean).
 #   Over seeds 0, 1, 3, 5 it beat the mean in 2 of 4 (3.682 / 3.777 / 3.725 / 3.766 m);
-#   without it seeds 0-6 beat it in 6 of 7.
+#   without it seeds 0-6 beat it in 6 of 7 (both single frame).
 model:
   backbone: small_cnn
   small_cnn_channels: [16, 32, 64, 96]
