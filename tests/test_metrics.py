@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -18,7 +17,7 @@ from coirl.metrics import (
     rasterize_agents,
     skimage_polygon,
 )
-from coirl.metrics.raster import agent_corner_pixels
+from coirl.metrics.raster import agent_corner_pixels, fill_polygons
 
 PI2 = math.pi / 2
 PROTOCOLS = ("raster", "exact")
@@ -69,12 +68,64 @@ def test_agent_raster_rounding_and_fill():
     # columns: round(98.6) = 99, round(102.6) = 103; rows: round(91.6) = 92, round(99.6) = 100
     assert sorted({int(p[0]) for p in pix}) == [99, 103] and sorted({int(p[1]) for p in pix}) == [92, 100]
     occ = rasterize_agents(box, np.ones((1, 1, 1), dtype=bool))
-    ref = np.zeros((200, 200), np.uint8)
-    cv2.fillPoly(ref, [pix], 1)
-    assert np.array_equal(occ[0, 0], ref)
     assert occ[0, 0, 92:101, 99:104].all() and occ.sum() == 9 * 5
     half = agent_corner_pixels(np.array([[0.0, 0.25, 0.5, 0.5, 0.0]]))  # 2x+100 = 100 +- 0.5: half-to-even
     assert sorted({int(p[0]) for p in half[0]}) == [100]  # 99.5 -> 100, 100.5 -> 100
+
+
+def _row_spans(occ: np.ndarray) -> dict[int, tuple[int, int]]:
+    """``{row: (first column, last column)}`` of a raster whose rows are contiguous."""
+    rows: dict[int, list[int]] = {}
+    for r, c in np.argwhere(occ):
+        rows.setdefault(int(r), []).append(int(c))
+    assert all(max(v) - min(v) + 1 == len(v) for v in rows.values())
+    return {r: (min(v), max(v)) for r, v in rows.items()}
+
+
+# Cells of cv2.fillPoly(np.zeros((200, 200)), [corners], 1) with opencv-python 4.7.0.72 (the version
+# VAD, LAW and CoIRL-AD pin), hard-coded: opencv-python 4.8-4.10 fill extra edge cells of the same
+# polygons (listed), so this fails if the fill rule drifts.
+VAD_ERA_FILL = {
+    # a 4.5 x 1.9 m car at (-1.27, -11.87), yaw 1.02: 47 cells; 4.10 adds 4
+    "car": ([[98, 119], [93, 127], [97, 129], [101, 121]],
+            {119: (98, 98), 120: (97, 100), 121: (97, 101), 122: (96, 100), 123: (95, 100), 124: (95, 99),
+             125: (94, 99), 126: (94, 98), 127: (93, 98), 128: (95, 97), 129: (97, 97)},
+            [(122, 101), (124, 100), (126, 99), (128, 98)]),
+    # the same car at (49.3, 10.0), yaw 0.6, across the right border (OpenCV's clipLine): 26 cells; 4.10 adds 1
+    "border": ([[201, 76], [194, 81], [196, 84], [203, 79]],
+               {77: (199, 199), 78: (198, 199), 79: (196, 199), 80: (195, 199), 81: (194, 199), 82: (195, 198),
+                83: (195, 197), 84: (196, 196)},
+               [(78, 197)]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(VAD_ERA_FILL))
+def test_fill_rule_is_opencv_4_7(name):
+    corners, spans, cells_4_10_adds = VAD_ERA_FILL[name]
+    occ = fill_polygons(np.array([corners]), np.array([0]), 1)[0]
+    assert _row_spans(occ) == spans
+    assert all(occ[r, c] == 0 for r, c in cells_4_10_adds)
+
+
+def test_fill_polygons_or_into_their_rasters_and_match_agent_boxes():
+    car = np.array(VAD_ERA_FILL["car"][0])
+    occ = fill_polygons(np.stack([car, car + [3, 0], car]), np.array([1, 1, 0]), 3)
+    assert occ[2].sum() == 0 and occ[0].sum() == 47  # polygons land in their own raster only
+    assert np.array_equal(occ[1], np.maximum(occ[0], np.roll(occ[0], 3, axis=1)))  # OR, not even-odd
+    box = np.array([-1.27, -11.87, 4.5, 1.9, 1.02])
+    assert agent_corner_pixels(box).tolist() == car.tolist()
+    assert np.array_equal(rasterize_agents(box[None, None, None], np.ones((1, 1, 1), bool))[0, 0], occ[0])
+
+
+def test_fill_polygons_degenerate_and_off_raster():
+    # a single point is one cell; a horizontal segment is its line; a polygon off the raster draws nothing
+    occ = fill_polygons(np.array([[[5, 7]] * 4, [[10, 3], [14, 3], [14, 3], [10, 3]], [[-9, -9], [-2, -9], [-2, -2], [-9, -2]]]),
+                        np.arange(3), 3)
+    assert np.argwhere(occ[0]).tolist() == [[7, 5]]
+    assert np.argwhere(occ[1]).tolist() == [[3, c] for c in range(10, 15)]
+    assert occ[2].sum() == 0
+    with pytest.raises(ValueError, match="polygons"):
+        fill_polygons(np.zeros((2, 4)), np.zeros(2), 1)
 
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)

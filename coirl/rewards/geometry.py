@@ -14,8 +14,8 @@ than :data:`OVERLAP_EPS` (1e-6 m, about the float32 spacing at 10 m, so
 always "no overlap".  Cross-checked against python-fcl on random and
 near-touching pairs (gaps down to 0.1 mm): identical answers.
 
-The ST-P3 raster collision check of the metrics (OpenCV / scikit-image
-semantics, CPU) lives in :mod:`coirl.metrics.raster`; it is a protocol, not
+The ST-P3 raster collision check of the metrics (OpenCV 4.7 / scikit-image
+semantics, numpy, CPU) lives in :mod:`coirl.metrics.raster`; it is a protocol, not
 geometry, and deliberately differs from the exact test here.
 """
 
