@@ -100,10 +100,24 @@ def _lightning_cli(argv: list[str]):
 
 
 def _check_inputs(cfg) -> None:
-    """Fail before anything is built (one error line): missing checkpoint, dataroot without data."""
+    """Fail before anything is built (one error line): missing checkpoint, backbone weights
+    not available, dataroot without data.
+
+    With a checkpoint file the backbone starts from random weights (``backbone_weights``
+    set to null): the checkpoint's weights replace them, so testing or resuming needs no
+    ImageNet download.
+    """
     ckpt = cfg.get("ckpt_path")
     if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not os.path.isfile(ckpt):
         raise UserError(f"checkpoint not found: {ckpt} (--ckpt_path)")
+    model = cfg.get("model")
+    if model is not None and "backbone_weights" in model:
+        if ckpt and os.path.isfile(ckpt):
+            model.backbone_weights = None
+        else:
+            from coirl.model.perception import resolve_backbone_weights
+
+            resolve_backbone_weights(model.get("backbone"), model.get("backbone_weights"))
     data = cfg.get("data")
     if data is not None and not data.get("synthesize"):
         from coirl.datamodules.prepare import validate_dataroot

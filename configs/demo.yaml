@@ -31,6 +31,7 @@
 #   without it seeds 0-6 beat it in 6 of 7 (both single frame).
 model:
   backbone: small_cnn
+  backbone_weights: null  # random init, offline (the paper configs load ImageNet weights)
   small_cnn_channels: [16, 32, 64, 96]
   embed_dims: 64
   num_heads: 4

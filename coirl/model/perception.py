@@ -11,12 +11,23 @@ Temporal variant (ours, REFERENCE s.2 "not in the release"), early fusion: with
 ``in_frames = 1 + P`` the views of frames T, T-1..T-P are stacked on the channel axis
 before the backbone, whose first convolution takes ``3 * in_frames`` channels
 (:func:`inflate_first_conv`), so motion (ego speed) is visible to the first layer.
+
+Pretrained weights (REFERENCE s.1: LAW and CoIRL-AD start Swin-T from ImageNet-1k):
+``weights="imagenet"`` loads torchvision's ImageNet-1k weights of the backbone
+(:data:`IMAGENET_WEIGHTS`), downloaded once into the torch hub cache
+(``$TORCH_HOME/hub/checkpoints``, default ``~/.cache/torch/hub/checkpoints``); when they
+are neither cached nor downloadable, :class:`BackboneWeightsError` says how to get them.
+They expect RGB inputs normalised with the ImageNet mean / std, which is what the data
+module feeds (and the release's ``img_norm_cfg``).
 """
 
 from __future__ import annotations
 
 import os
+import re
+import socket
 from collections.abc import Iterator
+from pathlib import Path
 
 import torch
 import torchvision
@@ -25,6 +36,88 @@ from torchvision.ops import FrozenBatchNorm2d
 
 BACKBONES: tuple[str, ...] = ("swin_t", "resnet18", "resnet34", "resnet50", "small_cnn")
 _RESNET_CHANNELS = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
+IMAGENET = "imagenet"
+# torchvision's ImageNet-1k weights per backbone (V1 everywhere: the classic recipes)
+IMAGENET_WEIGHTS: dict[str, str] = {
+    "swin_t": "Swin_T_Weights.IMAGENET1K_V1",
+    "resnet18": "ResNet18_Weights.IMAGENET1K_V1",
+    "resnet34": "ResNet34_Weights.IMAGENET1K_V1",
+    "resnet50": "ResNet50_Weights.IMAGENET1K_V1",
+}
+_DOWNLOAD_TIMEOUT_S = 30.0  # per socket operation, so an unreachable host fails instead of hanging
+
+
+class BackboneWeightsError(FileNotFoundError):
+    """The backbone's pretrained weights are not available; the message says how to get them
+    (a ``FileNotFoundError``, so ``coirl`` prints it as one ``coirl: error:`` line)."""
+
+
+def imagenet_weights_url(backbone: str) -> str:
+    """Download address of torchvision's ImageNet-1k weights of ``backbone``."""
+    if backbone not in IMAGENET_WEIGHTS:
+        raise ValueError(f"model.backbone_weights={IMAGENET}: no ImageNet weights for backbone {backbone!r} "
+                         f"(available for {', '.join(IMAGENET_WEIGHTS)}); use model.backbone_weights null")
+    return torchvision.models.get_weight(IMAGENET_WEIGHTS[backbone]).url
+
+
+def imagenet_weights_file(backbone: str) -> Path:
+    """Where torchvision keeps those weights: ``<torch.hub.get_dir()>/checkpoints/<file name>``."""
+    return Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(imagenet_weights_url(backbone))
+
+
+def _download(url: str, dst: Path) -> None:
+    """``url`` -> ``dst`` (checked against the sha256 prefix in torchvision's file name)."""
+    match = re.search(r"-([a-f0-9]*)\.", os.path.basename(url))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    previous = socket.getdefaulttimeout()
+    socket.setdefaulttimeout(_DOWNLOAD_TIMEOUT_S)
+    try:
+        torch.hub.download_url_to_file(url, str(dst), hash_prefix=match.group(1) if match else None, progress=False)
+    finally:
+        socket.setdefaulttimeout(previous)
+
+
+def fetch_imagenet_weights(backbone: str) -> Path:
+    """The cached ImageNet-1k state_dict file of ``backbone``, downloaded on first use.
+
+    Raises:
+        BackboneWeightsError: not cached and the download failed (one line: the address,
+            the cache path, the two command-line alternatives).
+    """
+    path = imagenet_weights_file(backbone)
+    if path.is_file():
+        return path
+    url = imagenet_weights_url(backbone)
+    try:
+        _download(url, path)
+    except (OSError, RuntimeError) as err:  # URLError / timeout / hash mismatch
+        reason = " ".join(str(err).split()) or type(err).__name__
+        raise BackboneWeightsError(
+            f"model.backbone_weights={IMAGENET}: torchvision's ImageNet-1k weights for {backbone} "
+            f"({IMAGENET_WEIGHTS[backbone]}) are not in the torch hub cache and could not be downloaded ({reason}). "
+            f"Download {url} to {path} (the cache is $TORCH_HOME/hub, default ~/.cache/torch/hub), "
+            f"or pass a local state dict with --model.backbone_weights /path/to/weights.pth, "
+            f"or start from random weights with --model.backbone_weights null") from None
+    return path
+
+
+def resolve_backbone_weights(backbone: str, weights: str | None) -> str | None:
+    """The local state_dict file ``weights`` stands for: None (random init), ``"imagenet"``
+    (:func:`fetch_imagenet_weights`) or a path to a state_dict file.
+
+    Raises:
+        ValueError: ``"imagenet"`` for a backbone without ImageNet weights (small_cnn).
+        BackboneWeightsError: ImageNet weights neither cached nor downloadable.
+        FileNotFoundError: a path that does not exist.
+    """
+    if not weights:
+        return None
+    if weights == IMAGENET:
+        return str(fetch_imagenet_weights(backbone))
+    if not os.path.isfile(weights):
+        raise FileNotFoundError(f"ImageEncoder: weights file {weights!r} (option `weights`, "
+                                f"model.backbone_weights) does not exist; use {IMAGENET!r} or null")
+    return weights
 
 
 class _SwinTrunk(nn.Module):
@@ -115,8 +208,6 @@ def _first_conv_owner(backbone: nn.Module) -> tuple[nn.Module, str]:
 
 def _load_backbone_weights(backbone: nn.Module, path: str) -> None:
     """Load a local state_dict (torchvision layout, classifier keys ignored) into ``backbone``."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"ImageEncoder: weights file {path!r} (option `weights`) does not exist")
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
@@ -140,8 +231,10 @@ class ImageEncoder(nn.Module):
     """Shared image encoder: backbone (last stage only) + Linear projection to ``embed_dims``.
 
     ``forward(img [B, V, 3, H, W]) -> (feats [B, V, h*w, D], (h, w))``.
-    Backbones are built with random init (``weights=None``, no downloads); ``weights``
-    optionally names a local state_dict loaded into the backbone.
+    ``weights``: None (random init, no downloads), ``"imagenet"`` (torchvision's ImageNet-1k
+    weights from the torch hub cache, downloaded once) or a local state_dict file
+    (:func:`resolve_backbone_weights`). Loaded weights are kept for frame T when early
+    fusion widens the first convolution; the past frames' channels start at zero.
     """
 
     def __init__(
@@ -156,6 +249,9 @@ class ImageEncoder(nn.Module):
         super().__init__()
         if in_frames < 1:
             raise ValueError(f"ImageEncoder: in_frames must be >= 1, got {in_frames}")
+        if backbone not in BACKBONES:
+            raise ValueError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
+        path = resolve_backbone_weights(backbone, weights)  # before the (slow) build: errors come first
         if backbone == "swin_t":
             self.backbone: nn.Module = _SwinTrunk()
         elif backbone in _RESNET_CHANNELS:
@@ -164,10 +260,10 @@ class ImageEncoder(nn.Module):
             self.backbone = _SmallCNN(tuple(small_cnn_channels), frozen_bn)
         else:
             raise ValueError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
-        if weights:
-            _load_backbone_weights(self.backbone, weights)
+        if path is not None:
+            _load_backbone_weights(self.backbone, path)
         owner, attr = _first_conv_owner(self.backbone)
-        setattr(owner, attr, inflate_first_conv(getattr(owner, attr), in_frames, zero_past=bool(weights)))
+        setattr(owner, attr, inflate_first_conv(getattr(owner, attr), in_frames, zero_past=path is not None))
         self.in_frames = in_frames
         self.backbone_name = backbone
         self.embed_dims = embed_dims

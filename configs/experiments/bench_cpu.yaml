@@ -2,6 +2,7 @@
 # competition every 50 iterations, one validation at the end, test on the full val split.
 model:
   backbone: small_cnn
+  backbone_weights: null  # random init, offline (the paper configs load ImageNet weights)
   small_cnn_channels: [16, 32, 64, 96]
   embed_dims: 64
   num_heads: 4

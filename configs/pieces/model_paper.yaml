@@ -2,7 +2,9 @@
 # 64 depth bins, AdamW lr 5e-5 (backbone x0.1), 500 warm-up iterations, clip 35.
 model:
   backbone: swin_t
-  backbone_weights: null
+  # torchvision's ImageNet-1k weights (REFERENCE s.1; the release loads swin_tiny_patch4_window7_224),
+  # downloaded once into the torch hub cache. Offline: a local state dict path, or null (random init).
+  backbone_weights: imagenet
   embed_dims: 256
   num_heads: 8
   ffn_dims: 1024

@@ -1,6 +1,7 @@
 # Test overlay: shrinks any config to a one-step CPU run on the tiny world of conftest.py.
 model:
   backbone: small_cnn
+  backbone_weights: null  # the paper configs load ImageNet weights; tests stay offline
   small_cnn_channels: [8, 16]
   embed_dims: 16
   num_heads: 2
