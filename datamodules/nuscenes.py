@@ -13,9 +13,13 @@ sample is decoded once, its pixels written, then its flag set, so a reader
 never takes a half-written sample; every process (DataLoader workers, DDP
 ranks) shares the file.  Pixels are stored channel-first, ready for torch.  Skipped with a warning above ``image_cache_max_gb``.
 
-Augmentation (``augment=True``, train only): torchvision v2 ``ColorJitter``
-per view, drawn from torch's RNG, which Lightning / the DataLoader seed per
-worker from the train loader's seeded generator (deterministic for a seed).
+Augmentation (``augment=True``, train split only; :mod:`.augment`): the release's
+photometric distortion (``photometric_distortion``) on the 0-255 views, then
+normalisation, then GridMask (``grid_mask_prob``) on the normalised views: one mask
+per backbone input (frame T with its past frames, and frame T-3 with its own), shared
+by the 6 views. Drawn from torch's RNG, which Lightning / the DataLoader seed per
+worker from the train loader's seeded generator (deterministic for a seed); the
+cached pixels are copied first, never changed.
 
 Temporal variant: ``img_past [P, V, 3, H, W]`` holds T-1..T-P and
 ``img_prev_past`` the P frames before T-3, walking ``prev_idx``; at a scene start
@@ -36,6 +40,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 from torchdata.stateful_dataloader import StatefulDataLoader
 
+from .augment import GridMask, PhotometricDistortion
 from .cache import Cache, DataError, load_cache
 from .prepare import cache_path, expected_settings, prepare, validate_dataroot
 from .schema import (AGENT_HUMAN, AGENT_VEHICLE, BEV_SIZE, CAMERAS, EVAL_RANGE_X, EVAL_RANGE_Y, N_FUTURE,
@@ -211,19 +216,15 @@ class NuScenesDataset(Dataset):
 
     def __init__(self, cache: Cache, indices: np.ndarray, dataroot: str | Path,
                  image_size: tuple[int, int] = (640, 384), mean=IMAGENET_MEAN, std=IMAGENET_STD,
-                 augment: bool = False, num_past_frames: int = 0, max_agents: int | None = None,
-                 image_store: ImageStore | None = None):
+                 photometric: PhotometricDistortion | None = None, grid_mask: GridMask | None = None,
+                 num_past_frames: int = 0, max_agents: int | None = None, image_store: ImageStore | None = None):
         self.cache, self.indices, self.dataroot = cache, np.asarray(indices, np.int64), Path(dataroot)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         mean = torch.tensor(mean, dtype=torch.float64).view(1, 3, 1, 1)
         std = torch.tensor(std, dtype=torch.float64).view(1, 3, 1, 1)
         self.scale, self.shift = (1.0 / (255.0 * std)).float(), (mean / std).float()
         self.num_past_frames, self.max_agents, self.store = int(num_past_frames), max_agents, image_store
-        self.jitter = None
-        if augment:
-            from torchvision.transforms import v2
-
-            self.jitter = v2.ColorJitter(brightness=0.3, contrast=0.3, saturation=0.3, hue=0.05)
+        self.photometric, self.grid_mask = photometric, grid_mask
         self.agent_group = np.array([agent_group(c) for c in cache.meta["categories"]] or [0], np.int64)
         a = cache.arrays
         w, h = self.image_size
@@ -242,12 +243,26 @@ class NuScenesDataset(Dataset):
 
         return self.store.get(i, load) if self.store is not None else load()
 
-    def images(self, i: int) -> torch.Tensor:
-        """``[V, 3, H, W]`` float32 normalised views of cache sample ``i``."""
-        x = torch.from_numpy(self._views_u8(i)).float()
-        if self.jitter is not None:
-            x = torch.stack([self.jitter(v) for v in x.div_(255.0)]).mul_(255.0)
+    def images(self, i: int, switches: torch.Tensor | None = None) -> torch.Tensor:
+        """``[V, 3, H, W]`` float32 normalised views of cache sample ``i``; with ``switches``
+        (``[7]`` bool of :meth:`PhotometricDistortion.draw_switches`) photometrically distorted."""
+        x = torch.from_numpy(self._views_u8(i)).float()  # a copy: the cached pixels stay untouched
+        if self.photometric is not None and switches is not None:
+            x = self.photometric(x, switches)
         return x.mul_(self.scale).sub_(self.shift)  # (x / 255 - mean) / std, contiguous and in place
+
+    def _apply_grid_mask(self, out: dict) -> None:
+        """GridMask on ``out`` in place of its image tensors: one draw for frame T with its
+        past frames (``img``, ``img_past``: one early-fused backbone input), one for T-3."""
+        if self.grid_mask is None:
+            return
+        h, w = out["img"].shape[-2:]
+        for keys in (("img", "img_past"), ("img_prev", "img_prev_past")):
+            mask = self.grid_mask.draw(h, w)
+            if mask is not None:
+                for key in keys:
+                    if key in out:
+                        out[key] = out[key] * mask  # new tensors: frames shared by both inputs stay clean
 
     def past_indices(self, i: int) -> list[int]:
         """Cache indices of the P keyframes before cache sample ``i``, newest first
@@ -283,12 +298,14 @@ class NuScenesDataset(Dataset):
         a, meta = self.cache.arrays, self.cache.meta
         j = int(a["prev3_idx"][i])
         # A keyframe needed twice (T-3 := T at a scene start, the earliest past frame
-        # repeated) is read and normalised once.
+        # repeated) is read and normalised once. The photometric switches are drawn once
+        # per sample, shared by all its frames (the release's aug_random_int).
         frames: dict[int, torch.Tensor] = {}
+        switches = self.photometric.draw_switches() if self.photometric is not None else None
 
         def views(idx: int) -> torch.Tensor:
             if idx not in frames:
-                frames[idx] = self.images(idx)
+                frames[idx] = self.images(idx, switches)
             return frames[idx]
 
         out = {
@@ -312,6 +329,7 @@ class NuScenesDataset(Dataset):
         if self.num_past_frames > 0:
             out["img_past"] = torch.stack([views(p) for p in self.past_indices(i)])
             out["img_prev_past"] = torch.stack([views(p) for p in self.past_indices(j)])
+        self._apply_grid_mask(out)
         out.update(self.agents(i))
         return out
 
@@ -407,7 +425,13 @@ class NuScenesDataModule(L.LightningDataModule):
         token_file, val_token_file: restrict test / val to the listed sample tokens.
         image_size: ``(W, H)`` of the resized views.
         normalize_mean, normalize_std: per-channel, 0-1 scale.
-        augment: photometric train-time augmentation.
+        augment: train-time augmentation of the train split (never val / test / holdout):
+            the two below. False (default): none, whatever they say.
+        photometric_distortion: with ``augment``, the release's photometric distortion
+            (:class:`~coirl.datamodules.augment.PhotometricDistortion`).
+        grid_mask_prob: with ``augment``, the probability of the release's GridMask per
+            backbone input (:class:`~coirl.datamodules.augment.GridMask`; release: 0.7);
+            0 turns it off.
         num_past_frames: ``P`` of the temporal variant (adds ``img_past``).
         batch_size, num_workers: DataLoader settings (val/test use the same).
         synthesize, synth_preset, synth_seed: build the synthetic world when
@@ -430,6 +454,7 @@ class NuScenesDataModule(L.LightningDataModule):
                  val_token_file: str | None = None, image_size: tuple[int, int] = (640, 384),
                  normalize_mean: tuple[float, float, float] = IMAGENET_MEAN,
                  normalize_std: tuple[float, float, float] = IMAGENET_STD, augment: bool = False,
+                 photometric_distortion: bool = True, grid_mask_prob: float = 0.7,
                  num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
                  synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
                  image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
@@ -444,6 +469,8 @@ class NuScenesDataModule(L.LightningDataModule):
             raise DataError(f"--data.max_agents must be >= 1 or null, got {max_agents}")
         if holdout_scenes < 0:
             raise DataError(f"--data.holdout_scenes must be >= 0, got {holdout_scenes}")
+        if not 0.0 <= grid_mask_prob <= 1.0:
+            raise DataError(f"--data.grid_mask_prob must be in [0, 1], got {grid_mask_prob}")
         self.dataroot, self.version = Path(dataroot), version
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.dataroot / "cache"
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -515,10 +542,13 @@ class NuScenesDataModule(L.LightningDataModule):
         if which not in self._datasets:
             hp = self.hparams
             cache = self._load()
+            augment = hp.augment and which == "train"
             self._datasets[which] = NuScenesDataset(
                 cache, self.indices(which), self.dataroot, self.image_size, hp.normalize_mean, hp.normalize_std,
-                augment=hp.augment and which == "train", num_past_frames=hp.num_past_frames,
-                max_agents=hp.max_agents, image_store=self._image_store(cache.path))
+                photometric=PhotometricDistortion() if augment and hp.photometric_distortion else None,
+                grid_mask=GridMask(hp.grid_mask_prob) if augment and hp.grid_mask_prob > 0 else None,
+                num_past_frames=hp.num_past_frames, max_agents=hp.max_agents,
+                image_store=self._image_store(cache.path))
         return self._datasets[which]
 
     def train_dataset(self) -> NuScenesDataset:
