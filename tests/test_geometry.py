@@ -33,6 +33,8 @@ def _one_agent_batch(agent_box: torch.Tensor, n: int = 6, drivable: torch.Tensor
         "agent_fut_boxes": agent_box.view(1, 1, 1, 5).expand(1, 1, n, 5).clone(),
         "agent_fut_masks": torch.ones(1, 1, n),
         "agent_valid": torch.ones(1, 1, dtype=torch.bool),
+        "agent_cls": torch.zeros(1, 1, dtype=torch.long),  # a vehicle
+        "agent_eval_mask": torch.ones(1, 1, dtype=torch.bool),
         "drivable_bev": torch.ones(1, 200, 200, dtype=torch.bool) if drivable is None else drivable,
     }
 
@@ -170,7 +172,7 @@ def test_collision_reward_head_on_and_gap():
 def test_map_term_penalises_box_half_off_road():
     drivable = torch.zeros(1, 200, 200, dtype=torch.bool)
     drivable[:, :, :100] = True  # only x < 0 is drivable
-    cfg = RewardConfig(imitation=False, collision=False)
+    cfg = RewardConfig(imitation=False, collision=False, ignore_expert_off_road=False)  # the expert straddles x = 0
     batch = _one_agent_batch(_box(40, 40, 1, 1, 0), drivable=drivable)
     left = torch.tensor([0.0, 0.0]).expand(1, 1, 6, 2).clone()
     left[..., 0, 0] = -3.0  # at x = -3 the whole box is on-road
@@ -180,5 +182,20 @@ def test_map_term_penalises_box_half_off_road():
     assert r_left.tolist() == [1.0] * 6
     # 9 sample points: x = -0.925 (3 points) on-road, x = 0 (3 points incl. centre) and x = +0.925 (3) off-road
     assert torch.allclose(r_centre, torch.full((6,), 3 / 9))
-    strict = compute_rewards(centre, batch, RewardConfig(imitation=False, collision=False, map_reduce="all"))["map"][0, 0]
+    strict_cfg = RewardConfig(imitation=False, collision=False, map_reduce="all", ignore_expert_off_road=False)
+    strict = compute_rewards(centre, batch, strict_cfg)["map"][0, 0]
     assert strict.tolist() == [0.0] * 6
+
+
+def test_map_term_exempts_steps_where_the_expert_is_off_road():
+    drivable = torch.zeros(1, 200, 200, dtype=torch.bool)
+    drivable[:, :, :100] = True  # only x < 0 is drivable
+    batch = _one_agent_batch(_box(40, 40, 1, 1, 0), drivable=drivable)
+    batch["ego_fut_trajs"][0, 0, 0] = -3.0  # the expert moves to x = -3 (on-road) at step 1 ...
+    batch["ego_fut_trajs"][0, 3, 0] = 3.0  # ... and back to x = 0, straddling the edge, from step 4
+    plan = torch.zeros(1, 1, 6, 2)  # the plan straddles x = 0 at every step: 3 of 9 points on-road
+    for reduce, off in (("fraction", 3 / 9), ("all", 0.0)):
+        on = compute_rewards(plan, batch, RewardConfig(imitation=False, collision=False, map_reduce=reduce))["map"][0, 0]
+        assert torch.allclose(on, torch.tensor([off, off, off, 1.0, 1.0, 1.0]))
+        cfg = RewardConfig(imitation=False, collision=False, map_reduce=reduce, ignore_expert_off_road=False)
+        assert torch.allclose(compute_rewards(plan, batch, cfg)["map"][0, 0], torch.full((6,), off))

@@ -24,6 +24,9 @@ def _batch(expert: torch.Tensor, agents: torch.Tensor | None = None, masks: torc
         "agent_fut_boxes": agents,
         "agent_fut_masks": torch.ones(b, a, n),
         "agent_valid": torch.ones(b, a, dtype=torch.bool),
+        "agent_cls": torch.zeros(b, a, dtype=torch.long),  # vehicles
+        "agent_eval_mask": torch.ones(b, a, dtype=torch.bool),
+        "fut_valid_flag": torch.ones(b, dtype=torch.bool) if masks is None else (masks > 0).all(dim=-1),
         "drivable_bev": torch.ones(b, 200, 200, dtype=torch.bool),
     }
 
@@ -145,7 +148,8 @@ def test_competition_score_kinds():
     release = competition_score(plan, batch, cfg, kind="release")
     e = math.exp(-1.0)
     assert torch.allclose(reward, torch.tensor([e, e * 2 / 4]), atol=1e-6)
-    assert torch.allclose(release, torch.tensor([(e + 5) / 6, 0.0]), atol=1e-6)
+    # release: the mean over all 6 steps, masked ones 0; sample 1 lacks steps 5, 6 (not fut_valid): no collision check
+    assert torch.allclose(release, torch.tensor([(e + 5) / 6, (e + 3) / 6]), atol=1e-6)
     # l2: minus the mean position error over valid steps, collisions do not count
     assert torch.allclose(competition_score(plan, batch, cfg, kind="l2"), torch.tensor([-1.0, -1.0]), atol=1e-6)
     drift = expert.clone()
@@ -153,6 +157,57 @@ def test_competition_score_kinds():
     assert torch.allclose(competition_score(drift, batch, cfg, kind="l2"), torch.tensor([-3.5, -2.5]), atol=1e-6)
     with pytest.raises(ValueError, match="'l2'"):
         competition_score(plan, batch, cfg, kind="col")
+
+
+def _release_batch(agent_cls: int = 0) -> dict:
+    """Expert 1 m/step ahead; an agent right of the path at y in [5, 7] (x in [1.5, 3.5])."""
+    expert = torch.tensor([[[0.0, 1.0]] * 6])
+    batch = _batch(expert, torch.tensor([2.5, 6.0, 2.0, 2.0, 0.0]).expand(1, 1, 6, 5).clone())
+    batch["agent_cls"][:] = agent_cls
+    return batch
+
+
+@pytest.mark.parametrize("protocol", ["raster", "exact"])
+def test_release_score_collision_as_the_release(protocol):
+    plan = torch.tensor([[[0.0, 1.0]] * 6])
+    plan[:, 0, 0] = 1.0  # 1 m to the right from step 1: the ego box reaches the agent at steps 3-5
+    e = math.exp(-1.0)
+    free = (e + 5) / 6
+    assert competition_score(plan, _release_batch(), kind="release", collision_protocol=protocol).item() == 0.0
+    # barriers and cones (AGENT_OTHER) do not count, nor agents outside the metric's set
+    other = competition_score(plan, _release_batch(agent_cls=2), kind="release", collision_protocol=protocol)
+    assert other.item() == pytest.approx(free, abs=1e-6)
+    outside = _release_batch()
+    outside["agent_eval_mask"][:] = False
+    assert competition_score(plan, outside, kind="release", collision_protocol=protocol).item() == pytest.approx(free, abs=1e-6)
+    # steps where the expert collides too are exempt: an expert that also drives at x = 1
+    same = _release_batch()
+    same["ego_fut_trajs"] = plan.clone()
+    assert competition_score(plan, same, kind="release", collision_protocol=protocol).item() == pytest.approx(1.0)
+    # the reward's configuration plays no part in the release score
+    cfg = RewardConfig(collision=False, collision_agents="all")
+    assert competition_score(plan, _release_batch(), cfg, kind="release", collision_protocol=protocol).item() == 0.0
+
+
+def test_collision_agents_option():
+    expert = torch.tensor([[[5.0, 0.0]] + [[0.0, 0.0]] * 5])  # the expert leaves sideways: it never collides
+    agents = torch.tensor([0.0, 4.0, 1.0, 1.0, 0.0]).expand(1, 3, 6, 5).clone()
+    batch = _batch(expert, agents)
+    batch["agent_cls"] = torch.tensor([[2, 1, 0]])  # a cone, a pedestrian, a car at the same spot, one per step below
+    batch["agent_fut_masks"] = torch.tensor([[[1.0, 0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0], [0, 0, 1.0, 0, 0, 0]]])
+    batch["agent_eval_mask"] = torch.tensor([[True, True, False]])  # the car is outside the metric's set
+    plan = torch.zeros(1, 1, 6, 2)
+    plan[0, 0, 0, 1] = 3.0  # the plan stops at y = 3: its box (y in [1.46, 5.54]) overlaps the spot at every step
+
+    def collision(agents: str) -> list[float]:
+        cfg = RewardConfig(imitation=False, map=False, collision_agents=agents)
+        return compute_rewards(plan, batch, cfg)["collision"][0, 0, :3].tolist()
+
+    assert collision("metric") == [1.0, 0.0, 1.0]
+    assert collision("vehicle_human") == [1.0, 0.0, 0.0]
+    assert collision("all") == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="collision_agents"):
+        RewardConfig(collision_agents="vehicles")
 
 
 def test_bad_config_and_batch_errors():

@@ -22,10 +22,10 @@ import torch
 import torchmetrics
 from torch import Tensor
 
-from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE
 from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
 from coirl.rewards.geometry import (EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_overlap, ego_boxes_from_plan,
                                    position_errors)
+from coirl.rewards.terms import agent_mask
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3)
 STEPS_PER_S: int = 2
@@ -35,13 +35,12 @@ _AVERAGINGS = ("stp3", "uniad")
 
 
 def eval_agent_mask(batch: dict) -> Tensor:
-    """``bool [B, A, n]``: the agents the collision metric uses, per future step."""
+    """``bool [B, A, n]``: the agents the collision metric uses, per future step
+    (:func:`coirl.rewards.terms.agent_mask` ``"metric"``, shared with the reward)."""
     for key in ("agent_eval_mask", "agent_valid", "agent_cls", "agent_fut_masks", "agent_fut_boxes"):
         if key not in batch:
             raise KeyError(f"planning metrics: batch is missing {key!r} (see coirl.datamodules.schema)")
-    cls = batch["agent_cls"]
-    keep = batch["agent_eval_mask"].bool() & batch["agent_valid"].bool() & ((cls == AGENT_VEHICLE) | (cls == AGENT_HUMAN))
-    return keep[..., None] & (batch["agent_fut_masks"] > 0)
+    return agent_mask(batch, "metric")
 
 
 def _collisions_raster(positions: Tensor, positions_e: Tensor, boxes: Tensor, active: Tensor) -> tuple[Tensor, Tensor]:

@@ -8,10 +8,12 @@ from coirl.rewards.geometry import (
     plan_headings,
     points_in_bev,
 )
-from coirl.rewards.terms import RewardConfig, boxes_overlap_fcl, collision_flags, competition_score, compute_rewards
+from coirl.rewards.terms import (RewardConfig, agent_mask, boxes_overlap_fcl, collision_flags, competition_score,
+                                 compute_rewards)
 
 __all__ = [
     "RewardConfig",
+    "agent_mask",
     "box_corners",
     "box_sample_points",
     "boxes_overlap",

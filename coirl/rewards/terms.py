@@ -8,15 +8,24 @@ with every factor optional (:class:`RewardConfig`).
 
 - imitation_t = exp(-||p_t - p_t^e||) on cumulative positions (the release),
   or on per-step displacements (the paper's eq. 3.3 on actions).
-- collision_t = 1 - [the ego box at step t overlaps any valid agent's future box
-  at step t] (exact oriented-box SAT, all agent classes).  Steps where the
-  expert's own box collides count as collision-free
+- collision_t = 1 - [the ego box at step t overlaps the future box at step t
+  of an agent of ``collision_agents``] (exact oriented-box SAT).  By default
+  (``"metric"``) the agents are the planning metric's, which are the ones the
+  release's reward uses: vehicles and humans with lidar + radar points, centre
+  within |x| <= 15 m, |y| <= 30 m at T (the release's training pipeline keeps
+  the boxes of the 10 detection classes in that range with points, and its
+  raster draws vehicles and humans only); barriers and cones do not count.
+  Steps where the expert's own box collides count as collision-free
   (``ignore_expert_collisions``).
 - map_t: sample points of the oriented ego box (corners, edge points, centre)
   looked up in ``drivable_bev``; the *fraction* of points on drivable cells
   (``map_reduce="fraction"``, default: a graded signal for the group-relative
   advantages), or 1 only if every point is drivable (``map_reduce="all"``).
-  Points outside the 100 m BEV window count as off-road.
+  Points outside the 100 m BEV window count as off-road.  Steps where the
+  expert's own box has a point off the drivable area count as on-road
+  (``ignore_expert_off_road``, the counterpart of ``ignore_expert_collisions``:
+  where the expert drives off the rasterised drivable area, the map, not the
+  driving, is what is wrong, so the plan is not penalised for following it).
 - range_t: the release's ``in_range``: 0 for the whole trajectory if any of its
   first ``range_steps`` waypoints leaves |x| <= range_x, |y| <= range_y.
 
@@ -31,9 +40,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE
 from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev, position_errors
 
 _BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
+COLLISION_AGENTS: tuple[str, ...] = ("metric", "vehicle_human", "all")
+COMPETITION_SCORES: tuple[str, ...] = ("release", "reward", "l2")
 
 
 @dataclass
@@ -44,6 +56,7 @@ class RewardConfig:
     imitation_on: str = "position"  # "position" (release) or "displacement" (paper eq. 3.3)
     collision: bool = True
     collision_box: str = "oriented"  # "oriented" (planned heading) or "metric" (unrotated, yaw = pi/2)
+    collision_agents: str = "metric"  # "metric" (release), "vehicle_human" (no range / points filter), "all" (+ barriers, cones)
     map: bool = True
     map_samples: int = 3  # points per box edge, corners included; plus the centre
     map_reduce: str = "fraction"  # "fraction" of points on-road, or "all" (1 iff every point on-road)
@@ -52,6 +65,7 @@ class RewardConfig:
     range_y: float = 30.0
     range_steps: int = 4
     ignore_expert_collisions: bool = True
+    ignore_expert_off_road: bool = True  # map term 1 where the expert's box leaves the drivable area
     ego_length: float = 4.084
     ego_width: float = 1.85
     ego_forward_offset: float = 0.5
@@ -61,6 +75,7 @@ class RewardConfig:
         checks = {
             "imitation_on": (self.imitation_on, ("position", "displacement")),
             "collision_box": (self.collision_box, ("oriented", "metric")),
+            "collision_agents": (self.collision_agents, COLLISION_AGENTS),
             "map_reduce": (self.map_reduce, ("fraction", "all")),
             "backend": (self.backend, ("torch", "fcl")),
         }
@@ -122,9 +137,30 @@ def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Ten
     return torch.tensor(out, dtype=torch.bool, device=a.device).reshape(shape)
 
 
-def _agent_valid(batch: dict) -> Tensor:
-    """``bool [B, A, n]``: agent exists (not padding) and has a box at step t."""
-    return batch["agent_valid"].bool()[..., None] & (batch["agent_fut_masks"] > 0)
+def agent_mask(batch: dict, agents: str = "metric") -> Tensor:
+    """``bool [B, A, n]``: the agents, and their future steps, that a collision check uses.
+
+    Always: the agent exists (``agent_valid``) and has a box at step t
+    (``agent_fut_masks``).  ``agents``:
+
+    - ``"metric"``: the planning metric's agents (REFERENCE section 3):
+      ``agent_eval_mask`` (lidar + radar points > 0, centre within the
+      15 x 30 m evaluation range at T) and class vehicle or human.  The
+      release's reward and competition score use the same set.
+    - ``"vehicle_human"``: every vehicle and human, no range or points filter.
+    - ``"all"``: every agent, barriers and cones included.
+    """
+    if agents not in COLLISION_AGENTS:
+        raise ValueError(f"agent_mask: agents (RewardConfig.collision_agents) must be one of {COLLISION_AGENTS}, got {agents!r}")
+    keys = ("agent_valid", "agent_fut_masks") + {"metric": ("agent_cls", "agent_eval_mask"), "vehicle_human": ("agent_cls",), "all": ()}[agents]
+    _require(batch, keys, f"agent_mask(agents={agents!r})")
+    keep = batch["agent_valid"].bool()
+    if agents != "all":
+        cls = batch["agent_cls"]
+        keep = keep & ((cls == AGENT_VEHICLE) | (cls == AGENT_HUMAN))
+    if agents == "metric":
+        keep = keep & batch["agent_eval_mask"].bool()
+    return keep[..., None] & (batch["agent_fut_masks"] > 0)
 
 
 def collision_flags(ego_boxes: Tensor, agent_boxes: Tensor, agent_valid: Tensor, backend: str = "torch") -> Tensor:
@@ -187,9 +223,9 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
 
     ego_kw = dict(length=cfg.ego_length, width=cfg.ego_width, forward_offset=cfg.ego_forward_offset)
     if cfg.collision:
-        _require(batch, ("agent_fut_boxes", "agent_fut_masks", "agent_valid"), "compute_rewards (collision term)")
+        _require(batch, ("agent_fut_boxes",), "compute_rewards (collision term)")
         agents = batch["agent_fut_boxes"].to(traj)
-        valid = _agent_valid(batch)
+        valid = agent_mask(batch, cfg.collision_agents).to(traj.device)
         oriented = cfg.collision_box == "oriented"
         ego = ego_boxes_from_plan(pos, traj, oriented=oriented, **ego_kw)
         hit = collision_flags(ego, agents, valid, cfg.backend)  # [B, M, n]
@@ -200,12 +236,18 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
 
     if cfg.map:
         _require(batch, ("drivable_bev",), "compute_rewards (map term)")
+        bev = batch["drivable_bev"].to(traj.device)
         ego = ego_boxes_from_plan(pos, traj, oriented=True, **ego_kw)
-        on_road = points_in_bev(box_sample_points(ego, cfg.map_samples), batch["drivable_bev"].to(traj.device))
+        on_road = points_in_bev(box_sample_points(ego, cfg.map_samples), bev)  # [B, M, n, P]
         if cfg.map_reduce == "fraction":
-            terms["map"] = on_road.to(traj.dtype).mean(dim=-1)
+            term = on_road.to(traj.dtype).mean(dim=-1)
         else:
-            terms["map"] = on_road.all(dim=-1).to(traj.dtype)
+            term = on_road.all(dim=-1).to(traj.dtype)
+        if cfg.ignore_expert_off_road:
+            ego_e = ego_boxes_from_plan(pos_e[:, None], expert[:, None], oriented=True, **ego_kw)
+            expert_off = ~points_in_bev(box_sample_points(ego_e, cfg.map_samples), bev).all(dim=-1)  # [B, 1, n]
+            term = torch.where(expert_off, torch.ones_like(term), term)
+        terms["map"] = term
 
     if cfg.range_box:
         head = pos[..., : cfg.range_steps, :]
@@ -218,49 +260,61 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
     return {"reward": reward, **terms}
 
 
-def competition_score(traj: Tensor, batch: dict, cfg: RewardConfig | None = None, kind: str = "reward") -> Tensor:
+def competition_score(
+    traj: Tensor, batch: dict, cfg: RewardConfig | None = None, kind: str = "release", collision_protocol: str = "raster"
+) -> Tensor:
     """Per-sample score of an actor's mean trajectory for the competition (paper section 3.4).
 
     Args:
         traj: ``[B, n, 2]`` per-step displacements (the actor's mean plan).
         batch: the schema batch.
-        cfg: the reward configuration.
-        kind: ``"reward"`` (**Decision**, REFERENCE section 2): mean over valid
-            steps of the training reward; ``"release"``: (no collision at any
-            valid step) x mean over valid steps of exp(-||d_t - d_t^e||) on
-            displacements, the collision term configured as in ``cfg``;
-            ``"l2"`` (ours, not the paper's): minus the mean over valid steps of
-            the position error ||p_t - p_t^e|| in metres, the planning metric's L2.
-            exp(-||p_t - p_t^e||) saturates for errors of metres, so the reward
-            score favours a plan precise on some samples and far off on others;
-            ``"l2"`` ranks the actors as the evaluation's L2 does.
+        cfg: the reward configuration (``kind="reward"`` only).
+        kind:
+
+            - ``"release"`` (the release's ``CompetitiveLearningMachine.give_score``,
+              the scale the thresholds 1 / 10 were calibrated on):
+              ``[no collision at any step] x (1/n) sum_t mask_t exp(-||d_t - d_t^e||)``
+              on per-step displacements ``d``; the sum runs over the n steps and
+              masked steps add 0 (the release's ``mean`` over all n).  The
+              collision is the planning metric's (:func:`coirl.metrics.planning_errors`,
+              ``collision_protocol`` "raster": the ST-P3 raster, as the release):
+              its agents (vehicles and humans of the metric), steps where the
+              expert collides exempt, and only for samples with
+              ``fut_valid_flag`` (the release checks no collision otherwise).
+            - ``"reward"``: mean over valid steps of the training reward of ``cfg``.
+            - ``"l2"`` (ours, not the paper's): minus the mean over valid steps of
+              the position error ||p_t - p_t^e|| in metres, the planning metric's
+              L2.  exp(-||p_t - p_t^e||) saturates for errors of metres, so the
+              reward score favours a plan precise on some samples and far off on
+              others; ``"l2"`` ranks the actors as the evaluation's L2 does.
+
+        collision_protocol: ``"raster"`` or ``"exact"`` (``kind="release"`` only;
+            see :mod:`coirl.metrics.planning`).
 
     Returns:
         ``[B]`` scores (0 for samples without any valid step).
     """
-    cfg = cfg or RewardConfig()
     if traj.dim() != 3 or traj.shape[-1] != 2:
         raise ValueError(f"competition_score: traj must be [B, n, 2] displacements, got {tuple(traj.shape)}")
+    if kind not in COMPETITION_SCORES:
+        raise ValueError(f"competition_score: kind must be one of {COMPETITION_SCORES}, got {kind!r}")
     mask = batch["ego_fut_masks"].to(traj)
+    if kind == "release":
+        return _release_score(traj, batch, mask, collision_protocol)
     denom = mask.sum(dim=-1).clamp(min=1.0)
     if kind == "reward":
-        reward = compute_rewards(traj[:, None], batch, cfg)["reward"][:, 0]
+        reward = compute_rewards(traj[:, None], batch, cfg or RewardConfig())["reward"][:, 0]
         return reward.sum(dim=-1) / denom
-    if kind == "release":
-        expert = batch["ego_fut_trajs"].to(traj)
-        imit = torch.exp(-(traj - expert).norm(dim=-1))
-        score = (imit * mask).sum(dim=-1) / denom
-        if cfg.collision:
-            col_cfg = RewardConfig(
-                imitation=False, collision=True, collision_box=cfg.collision_box, map=False, range_box=False,
-                ignore_expert_collisions=cfg.ignore_expert_collisions, ego_length=cfg.ego_length,
-                ego_width=cfg.ego_width, ego_forward_offset=cfg.ego_forward_offset, backend=cfg.backend,
-            )
-            free = compute_rewards(traj[:, None], batch, col_cfg)["collision"][:, 0]
-            collided = ((1.0 - free) * mask).sum(dim=-1) > 0
-            score = score * (~collided).to(traj.dtype)
-        return score
-    if kind == "l2":
-        err = position_errors(traj, batch["ego_fut_trajs"].to(traj))
-        return -(err * mask).sum(dim=-1) / denom
-    raise ValueError(f"competition_score: kind must be 'reward', 'release' or 'l2', got {kind!r}")
+    err = position_errors(traj, batch["ego_fut_trajs"].to(traj))
+    return -(err * mask).sum(dim=-1) / denom
+
+
+def _release_score(traj: Tensor, batch: dict, mask: Tensor, collision_protocol: str) -> Tensor:
+    """The release's competition score ``[B]`` (see :func:`competition_score`)."""
+    from coirl.metrics.planning import planning_errors  # deferred: coirl.metrics imports coirl.rewards
+
+    traj = traj.float()
+    imitation = torch.exp(-(traj - batch["ego_fut_trajs"].to(traj)).norm(dim=-1)) * mask.float()  # [B, n]
+    col = planning_errors(traj, batch, collision_protocol)["col"]  # [B, n]: the plan collides, the expert does not
+    collided = (col > 0).any(dim=-1) & batch["fut_valid_flag"].bool().to(traj.device)
+    return imitation.mean(dim=-1) * (~collided).to(traj.dtype)
