@@ -2,11 +2,44 @@
 
 Every training iteration each actor's mean trajectory is scored; the scores
 are accumulated. Every ``every_n_steps`` iterations the accumulated scores,
-averaged over ranks, are compared. With ``D = |S_il - S_rl|``:
+averaged over ranks, are compared. With ``D = |S_il - S_rl|`` and the
+thresholds ``gap_scale x min_gap``, ``gap_scale x max_gap``:
 
 * ``D <= min_gap``: keep both;
 * ``min_gap < D < max_gap``: soft merge, ``loser = p * loser + (1 - p) * winner``;
 * ``D >= max_gap``: the loser's exchanged modules are replaced by the winner's.
+
+What is accumulated, exactly as the release (``CompetitiveLearningMachine``):
+each iteration adds, per actor, the mean over the batch of the per-sample score
+(:func:`coirl.rewards.competition_score`); after ``k = every_n_steps``
+iterations the sums are averaged over the ranks.  The release runs batch 1 per
+GPU on 8 GPUs, so its ``S`` is the sum over k = 100 iterations of the 8 GPUs'
+mean, i.e. ``k`` times the mean per-sample score over the 800 samples.  Here
+too ``S = k x`` (mean per-sample score over the window), whatever the batch
+size and the number of ranks (equal batches on every rank): they change the
+noise of that mean, not its scale.  So the thresholds 1 / 10 of the paper
+(k = 100, ``score="release"``, per-sample scores in [0, 1]) say: keep when the
+actors' mean per-sample scores differ by at most 0.01, replace from 0.1 on.
+
+``min_gap`` and ``max_gap`` are on that scale: the release score summed over
+k iterations.  They are used as given times ``gap_scale``, which is for the
+user to set where the scale differs, for two reasons:
+
+* ``every_n_steps`` other than 100: the sums grow with k, so thresholds
+  calibrated for k = 100 mean ``100 / k`` times larger per-sample differences;
+  ``gap_scale = k / 100`` keeps their per-sample meaning (we keep the release's
+  definition, a sum, rather than rescale silently).
+* ``score`` other than ``"release"``: ``"l2"`` is in metres.  For a plan off by
+  a constant per-step displacement error ``e`` (small), the release score drops
+  by ``e`` per sample, the mean position error over n = 6 steps grows by
+  ``(n + 1) / 2 x e = 3.5 e``: ``gap_scale = 3.5`` puts the thresholds on the
+  same footing.  ``"reward"`` (exp(-position error), per step) also falls by
+  ``3.5 e`` for small ``e`` but saturates for errors of metres, so no single
+  factor fits; the release score is the one the thresholds were made for.
+
+No automatic factor is applied: one derived from a small-error expansion would
+be a guess presented as a calibration.  Left unset (``None``, meaning 1) with a
+score other than ``"release"``, a warning says so.
 
 With ``score_on="holdout"`` the scores are not accumulated on the training
 batches but computed at each comparison on held-out train scenes
@@ -34,8 +67,11 @@ import torch
 from lightning.fabric.utilities.apply_func import move_data_to_device
 from torch import Tensor, nn
 
+from lightning.pytorch.utilities import rank_zero_warn
+
 from coirl.report import atomic_write_text
 from coirl.rewards import competition_score
+from coirl.rewards.terms import COMPETITION_SCORES
 
 RELEASE_MODULES: tuple[str, ...] = (
     "latent.view_queries",
@@ -46,6 +82,7 @@ RELEASE_MODULES: tuple[str, ...] = (
     "planning_head",
 )
 KEEP, MERGE, REPLACE = "keep", "merge", "replace"
+COLLISION_PROTOCOLS: tuple[str, ...] = ("raster", "exact")
 
 
 def exchanged_tensors(actor: nn.Module, name: str) -> list[Tensor]:
@@ -94,26 +131,43 @@ class Competition(pl.Callback):
         max_gap: float = 10.0,
         p: float = 0.5,
         modules: list[str] | None = None,
-        score: str = "reward",
+        score: str = "release",
         score_on: str = "train",
+        gap_scale: float | None = None,
+        collision_protocol: str = "raster",
     ) -> None:
+        """See the module docstring; ``min_gap`` / ``max_gap`` are on the release score's
+        scale (summed over ``every_n_steps`` iterations) and multiplied by ``gap_scale``;
+        ``collision_protocol`` is the release score's collision check ("raster": the
+        ST-P3 raster of the metric, as the release; "exact": box overlap, on device)."""
         if every_n_steps < 1:
             raise ValueError(f"Competition.every_n_steps={every_n_steps} must be >= 1")
         if not min_gap <= max_gap:
             raise ValueError(f"Competition: min_gap={min_gap} must not exceed max_gap={max_gap}")
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"Competition.p={p} must lie in [0, 1]")
-        if score not in ("reward", "release", "l2"):
-            raise ValueError(f"Competition.score={score!r} is not one of reward, release, l2")
+        if score not in COMPETITION_SCORES:
+            raise ValueError(f"Competition.score={score!r} is not one of {', '.join(COMPETITION_SCORES)}")
         if score_on not in ("train", "holdout"):
             raise ValueError(f"Competition.score_on={score_on!r} is not one of train, holdout")
+        if gap_scale is not None and not gap_scale > 0:
+            raise ValueError(f"Competition.gap_scale={gap_scale} must be > 0")
+        if collision_protocol not in COLLISION_PROTOCOLS:
+            raise ValueError(f"Competition.collision_protocol={collision_protocol!r} is not one of raster, exact")
+        if gap_scale is None and score != "release":
+            rank_zero_warn(
+                f"Competition(score={score!r}): min_gap / max_gap are on the release score's scale; "
+                "set Competition.gap_scale for this score (e.g. 3.5 for l2), or to 1.0 to keep them as they are"
+            )
         self.every_n_steps = every_n_steps
         self.min_gap = min_gap
         self.max_gap = max_gap
+        self.gap_scale = 1.0 if gap_scale is None else float(gap_scale)
         self.p = p
         self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
         self.score = score
         self.score_on = score_on
+        self.collision_protocol = collision_protocol
         self.acc = {"il": 0.0, "rl": 0.0}
         self.wins = {"il": 0, "rl": 0}
         self.comparisons = 0
@@ -141,7 +195,7 @@ class Competition(pl.Callback):
         if self.score_on == "train":
             plans = outputs["plans"]
             for name in ("il", "rl"):
-                s = competition_score(plans[name], batch, pl_module.reward_cfg, kind=self.score)
+                s = competition_score(plans[name], batch, pl_module.reward_cfg, self.score, self.collision_protocol)
                 self.acc[name] += float(s.mean())
         if trainer.global_step % self.every_n_steps == 0:
             if self.score_on == "holdout":
@@ -163,7 +217,8 @@ class Competition(pl.Callback):
                     batch = move_data_to_device(batch, pl_module.device)
                     plans = pl_module.actor_plans(batch)
                     for name in total:
-                        s = competition_score(plans[name].float(), batch, pl_module.reward_cfg, kind=self.score)
+                        s = competition_score(plans[name].float(), batch, pl_module.reward_cfg, self.score,
+                                              self.collision_protocol)
                         total[name] += float(s.sum())
                     n += batch["img"].shape[0]
         finally:
@@ -176,7 +231,7 @@ class Competition(pl.Callback):
         if trainer is not None and trainer.world_size > 1:
             scores = trainer.strategy.reduce(scores, reduce_op="mean")
         s_il, s_rl = float(scores[0]), float(scores[1])
-        action, winner = decide(s_il, s_rl, self.min_gap, self.max_gap)
+        action, winner = decide(s_il, s_rl, self.gap_scale * self.min_gap, self.gap_scale * self.max_gap)
         if winner is not None:
             loser = "rl" if winner == "il" else "il"
             exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)

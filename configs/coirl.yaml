@@ -22,7 +22,10 @@ model:
     imitation_on: position
     collision: true
     collision_box: oriented
+    collision_agents: metric  # vehicles and humans of the metric, as the release (not barriers, cones)
+    ignore_expert_collisions: true
     map: true
+    ignore_expert_off_road: true  # no map penalty where the expert itself leaves the drivable area
     range_box: false
 trainer:
   max_epochs: 24
@@ -37,11 +40,14 @@ trainer:
         decay: 0.9
     - class_path: coirl.callbacks.Competition
       init_args:
+        # the release's score and thresholds: (no collision, ST-P3 raster) x mean_t exp(-||d_t - d_t^e||),
+        # batch means summed over k = 100 iterations, averaged over ranks
         every_n_steps: 100
         min_gap: 1.0
         max_gap: 10.0
         p: 0.5
-        score: reward
+        score: release
+        collision_protocol: raster
     - class_path: coirl.callbacks.CompetitionDiagnostics
       init_args:
         every_n_steps: 10

@@ -225,3 +225,69 @@ def test_competition_holdout_needs_holdout_scenes():
         Competition(score_on="holdout").setup(trainer, m, "fit")
     with pytest.raises(ValueError, match="score_on"):
         Competition(score_on="val")
+
+
+def test_competition_sums_batch_means_of_the_release_score_and_scales_the_gaps():
+    from coirl.rewards import competition_score
+    from tests.batch_factory import make_batch
+
+    m = HoldoutModule()
+    trainer = FakeTrainer([], m)
+    batches = [make_batch(B=3, seed=4), make_batch(B=2, seed=5)]
+    plans = [{"il": b["ego_fut_trajs"], "rl": b["ego_fut_trajs"] + torch.tensor([1.0, 0.0])} for b in batches]
+    expect = {name: sum(float(competition_score(p[name], b, kind="release").mean()) for p, b in zip(plans, batches))
+              for name in ("il", "rl")}
+    assert expect["il"] == pytest.approx(2.0)  # the expert's own plan: 1 per sample, summed over 2 iterations
+    gap = expect["il"] - expect["rl"]  # 2 (1 - exp(-1)) = 1.26 where the RL plan collides nowhere
+    assert 1.0 < gap < 2.0
+    for scale, action in ((None, "merge"), (0.5, "replace")):  # thresholds 1 / 2, or 0.5 / 1
+        comp = Competition(every_n_steps=2, min_gap=1.0, max_gap=2.0, gap_scale=scale)
+        comp.setup(trainer, m, "fit")
+        for step, (p, b) in enumerate(zip(plans, batches), start=1):
+            trainer.global_step = step
+            comp.on_train_batch_end(trainer, m, {"plans": p}, b, step - 1)
+        last = comp.history[-1]
+        assert (last["score_il"], last["score_rl"]) == (pytest.approx(expect["il"]), pytest.approx(expect["rl"]))
+        assert (last["action"], last["winner"]) == (action, "il")
+
+
+def test_competition_score_options_and_warning():
+    assert Competition().score == "release" and Competition().collision_protocol == "raster"
+    with pytest.warns(UserWarning, match="gap_scale"):
+        Competition(score="l2")
+    with pytest.raises(ValueError, match="gap_scale"):
+        Competition(gap_scale=0.0)
+    with pytest.raises(ValueError, match="collision_protocol"):
+        Competition(collision_protocol="fcl")
+    with pytest.raises(ValueError, match="score"):
+        Competition(score="col")
+
+
+def _callback_args(config: str, class_name: str) -> dict:
+    """init_args of the ``class_name`` callback of a config: its ``# base:`` chain read in order,
+    ``trainer.callbacks`` replacing the list and ``trainer.callbacks+`` appending to it."""
+    import yaml
+
+    from coirl.cli import config_bases
+    from tests.conftest import REPO
+
+    callbacks: list = []
+    for path in config_bases(str(REPO / config)):
+        trainer = (yaml.safe_load(open(path)) or {}).get("trainer") or {}
+        callbacks = list(trainer.get("callbacks", callbacks)) + list(trainer.get("callbacks+", []))
+    found = [cb.get("init_args", {}) for cb in callbacks if cb["class_path"].endswith("." + class_name)]
+    assert len(found) == 1, (config, class_name, len(found))
+    return found[0]
+
+
+@pytest.mark.parametrize("config, min_gap, max_gap", [
+    ("configs/coirl.yaml", 1.0, 10.0),
+    ("configs/ablations/coirl_wo_wm.yaml", 1.0, 10.0),
+    ("configs/ablations/cross_city_coirl.yaml", 0.5, 10.0),
+    ("configs/experiments/competition_every50.yaml", 0.5, 5.0),
+])
+def test_paper_configs_compete_on_the_release_score(config, min_gap, max_gap):
+    args = _callback_args(config, "Competition")
+    assert args["score"] == "release"
+    assert args["min_gap"] * args.get("gap_scale", 1.0) == min_gap
+    assert args["max_gap"] * args.get("gap_scale", 1.0) == max_gap
