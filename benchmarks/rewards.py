@@ -1,7 +1,8 @@
 """Reward speed: one sample's 192 trajectories x 6 steps x 64 agents.
 
 Prints the median time of :func:`coirl.rewards.compute_rewards` (imitation +
-oriented-box collision + map terms, torch backend, after warm-up), and the
+oriented-box collision + map terms, torch backend, after warm-up), of the
+release competition score of one plan (its raster collision check), and the
 batched SAT collision's speed-up over a python-fcl loop on the same 73,728
 box pairs (fcl objects built once per box, then ``fcl.collide`` per pair), with
 the check that both give identical answers.  Last line:
@@ -22,7 +23,8 @@ import time
 
 import torch
 
-from coirl.rewards import RewardConfig, boxes_overlap, boxes_overlap_fcl, compute_rewards, ego_boxes_from_plan
+from coirl.rewards import (RewardConfig, boxes_overlap, boxes_overlap_fcl, competition_score, compute_rewards,
+                           ego_boxes_from_plan)
 
 
 def make_sample(device: str, m: int = 192, n: int = 6, a: int = 64, seed: int = 0) -> tuple[torch.Tensor, dict]:
@@ -45,6 +47,9 @@ def make_sample(device: str, m: int = 192, n: int = 6, a: int = 64, seed: int = 
         "agent_fut_boxes": boxes,
         "agent_fut_masks": (torch.rand(1, a, n, generator=g) < 0.9).float(),
         "agent_valid": torch.ones(1, a, dtype=torch.bool),
+        "agent_cls": torch.zeros(1, a, dtype=torch.long),  # vehicles, all in the metric's set: every agent counts
+        "agent_eval_mask": torch.ones(1, a, dtype=torch.bool),
+        "fut_valid_flag": torch.ones(1, dtype=torch.bool),
         "drivable_bev": drivable,
     }
     return traj.to(device), {k: v.to(device) for k, v in batch.items()}
@@ -82,6 +87,8 @@ def main() -> None:
         agents = batch["agent_fut_boxes"][:, None]  # [1, 1, A, n, 5]
         sat_ms = median_ms(lambda: boxes_overlap(ego, agents), args.device, args.warmup, args.runs)
         sat = boxes_overlap(ego, agents).cpu()
+        release_ms = median_ms(lambda: competition_score(traj[:, 0], batch, kind="release"), args.device, args.warmup,
+                               max(args.runs // 10, 5))
     n_pairs = sat.numel()
     fcl_times = []
     for _ in range(3):
@@ -96,6 +103,7 @@ def main() -> None:
     print(f"batched SAT collision, {n_pairs} box pairs: {sat_ms:.3f} ms ({sat.float().mean().item() * 100:.1f}% overlapping)")
     print(f"python-fcl loop, same pairs (median of 3): {fcl_ms:.1f} ms; mismatches: {mismatches}")
     print(f"collision speed-up over python-fcl: {fcl_ms / sat_ms:.0f}x")
+    print(f"release competition score (ST-P3 raster on CPU, one plan, 64 agents x 6 steps): {release_ms:.3f} ms")
     if mismatches:
         raise SystemExit(f"benchmarks/rewards.py: SAT and python-fcl disagree on {mismatches} pairs")
     print(f"reward_ms_192x6x64: {reward_ms:.3f}")
