@@ -268,6 +268,45 @@ def test_sigma_clamped() -> None:
         torch.testing.assert_close(actor.plan(tokens, cmd)["sigma"], torch.full((2, 6), math.log(2.0)))
 
 
+def test_sigma_is_per_mode_and_picked_by_the_command() -> None:
+    actor = small_actor("inverse")
+    assert [l.out_features for l in actor.stochastic_head if isinstance(l, nn.Linear)] == [D, D, 3]
+    last = actor.stochastic_head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.5, 1.5, 3.0]))  # one sigma per mode (right, left, straight)
+        out = actor.plan(torch.randn(3, 12, D), torch.eye(3)[[2, 0, 1]])
+    want = torch.nn.functional.softplus(torch.tensor([3.0, 0.5, 1.5]))[:, None].expand(3, 6)
+    torch.testing.assert_close(out["sigma"], want)
+    with torch.no_grad():  # each step its own sigma (the head runs on each waypoint feature)
+        last.weight.normal_()
+        sig = actor.plan(torch.randn(2, 12, D), torch.eye(3)[[0, 1]])["sigma"]
+    assert sig.shape == (2, 6) and sig.std(dim=1).min() > 0
+
+
+def test_deterministic_actor_has_no_sigma() -> None:
+    actor = small_actor("none", stochastic=False)
+    assert actor.stochastic_head is None and not actor.stochastic
+    out = actor.plan(torch.randn(2, 12, D), torch.eye(3)[[0, 1]])
+    assert "sigma" not in out and out["mu"].shape == (2, 6, 2)
+    assert not any(k.startswith("stochastic_head") for k in actor.state_dict())
+
+
+def test_waypoint_attention_exists_only_with_a_mask() -> None:
+    actor = small_actor("none")
+    assert actor.waypoint_attn is None and not any("waypoint_attn" in k for k in actor.state_dict())
+    actor.set_mask("inverse")  # built fresh, trainable
+    attn = actor.waypoint_attn
+    assert attn is not None and all(p.requires_grad for p in attn.parameters())
+    actor.set_mask("ar")  # same weights, other mask
+    assert actor.waypoint_attn is attn and actor.attn_mask.equal(waypoint_mask("ar", 6))
+    actor.set_mask("none")
+    assert actor.waypoint_attn is None and actor.attn_mask is None
+    frozen = small_actor("none").requires_grad_(False)
+    frozen.set_mask("inverse")  # a frozen copy (PPO-lite's behaviour actor) gets a frozen attention
+    assert not any(p.requires_grad for p in frozen.waypoint_attn.parameters())
+
+
 def test_world_model_shapes_and_broadcast() -> None:
     torch.manual_seed(0)
     wm = LatentWorldModel(D, **SMALL).eval()
@@ -315,6 +354,8 @@ def test_paper_size_head_dims() -> None:
     assert actor.latent.view_queries.shape == (6, 6, 256)
     assert actor.latent.num_tokens == 36
     assert actor.planning_head[-1].out_features == 6
+    assert [l.in_features for l in actor.stochastic_head if isinstance(l, nn.Linear)] == [256, 256, 256]
+    assert actor.stochastic_head[-1].out_features == 3  # release waypoint_cov_head: one sigma per mode
     assert actor.latent.view_decoders[0][0].ffn[0].out_features == 1024
     assert actor.latent.view_decoders[0][0].cross_attn.num_heads == 8
     assert LatentWorldModel(256).fuse[0].in_features == 268

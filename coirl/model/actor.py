@@ -4,9 +4,13 @@ Paper section 3.1 (actor modeling): ``s_w = CrossAttn(Q_w, s, s)``, ``tau_a = Pl
 Section 3.2 (backward planning): one self-attention over the n waypoint features with an
 inverse causal mask, so ``pi_i`` depends on ``s_{w, j >= i}``; forward AR (``j <= i``) is the
 ablation. As in the authors' release the attention output replaces the features (no residual).
-With mask ``"none"`` (LAW) the attention is skipped entirely: its parameters still exist so that
-the mask can be switched at run time (``set_mask``), but receive no gradient while it is off.
-Section 3.3: the stochastic head gives one sigma per step, ``softplus(x).clamp(sigma_min, sigma_max)``.
+With mask ``"none"`` (LAW) there is no attention: it is not built, so that every built parameter
+gets a gradient (plain DDP). :meth:`Actor.set_mask` builds it (fresh init) or drops it; call it
+before the optimisers exist (the ``CausalMask`` callback does so in ``setup``).
+Section 3.3, stochastic head (REFERENCE s.2, the release's ``waypoint_cov_head`` with
+``simple_gaussian``): an MLP ``D -> D -> D -> n_modes`` on each waypoint feature, one sigma per step
+per mode, ``softplus(x).clamp(sigma_min, sigma_max)``; the command picks the mode, like the mean.
+Only an actor that an RL loss reads has it (``stochastic=True``).
 """
 
 from __future__ import annotations
@@ -50,7 +54,8 @@ class Actor(nn.Module):
 
     ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw, cmd [B, n_modes])`` returns
     ``dict(mu [B, n, 2], sigma [B, n], modes [B, n_modes, n, 2], wp [B, n, D], tokens [B, N_t, D])``;
-    ``mu`` are the per-step displacements of the commanded mode.
+    ``mu`` are the per-step displacements of the commanded mode, ``sigma`` its per-step std
+    (only with ``stochastic=True``; a deterministic actor has no ``sigma`` key).
 
     Every mode's displacements are the planning head's output plus the buffer
     ``anchor [n_modes, n, 2]``: zeros by default (the paper's head), or a fixed trajectory
@@ -70,12 +75,15 @@ class Actor(nn.Module):
         sigma_min: float = 0.2,
         sigma_max: float = 5.0,
         latent: dict | None = None,
+        stochastic: bool = True,
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
             raise ValueError(f"Actor: need 0 < sigma_min <= sigma_max, got {sigma_min}, {sigma_max}")
         self.n_steps = n_steps
         self.n_modes = n_modes
+        self.embed_dims = embed_dims
+        self.num_heads = num_heads
         self.sigma_min = sigma_min
         self.sigma_max = sigma_max
         latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout)
@@ -85,19 +93,36 @@ class Actor(nn.Module):
         self.latent = LatentExtractor(**latent_kwargs)
         self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims))  # N(0, 1), as nn.Embedding
         self.waypoint_decoder = query_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
-        self.waypoint_attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
-        self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
-        self.stochastic_head = mlp([embed_dims, embed_dims, 1])
-        self.register_buffer("anchor", torch.zeros(n_modes, n_steps, 2))
+        self.waypoint_attn: nn.MultiheadAttention | None = None
         self.mask = "none"
         self.set_mask(mask)
+        self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
+        self.stochastic_head = mlp([embed_dims, embed_dims, embed_dims, n_modes]) if stochastic else None
+        self.register_buffer("anchor", torch.zeros(n_modes, n_steps, 2))
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the actor has the stochastic head (outputs ``sigma``)."""
+        return self.stochastic_head is not None
 
     def set_mask(self, kind: str) -> None:
-        """Switch the waypoint mask (``"none"``, ``"ar"`` or ``"inverse"``)."""
+        """Switch the waypoint mask (``"none"``, ``"ar"`` or ``"inverse"``).
+
+        The waypoint attention exists exactly while a mask is set: switching to ``"none"``
+        drops it, switching from ``"none"`` builds a freshly initialised one (on the actor's
+        device, ``requires_grad`` like the actor's other parameters). Switching between
+        ``"ar"`` and ``"inverse"`` keeps its weights.
+        """
         m = waypoint_mask(kind, self.n_steps)
+        ref = self.waypoint_queries
         self.mask = kind
+        if m is None:
+            self.waypoint_attn = None
+        elif self.waypoint_attn is None:
+            attn = nn.MultiheadAttention(self.embed_dims, self.num_heads, batch_first=True)
+            self.waypoint_attn = attn.to(device=ref.device, dtype=ref.dtype).requires_grad_(ref.requires_grad)
         if "attn_mask" in self._buffers:
-            self._buffers["attn_mask"] = None if m is None else m.to(self.waypoint_queries.device)
+            self._buffers["attn_mask"] = None if m is None else m.to(ref.device)
         else:
             self.register_buffer("attn_mask", m, persistent=False)
 
@@ -117,7 +142,7 @@ class Actor(nn.Module):
 
     def refine(self, wp: Tensor) -> Tensor:
         """Backward-planning / AR self-attention over ``wp [B, n, D]`` (output replaces it); identity for ``"none"``."""
-        if self.attn_mask is None:
+        if self.waypoint_attn is None:
             return wp
         mask = self.attn_mask.to(wp.device)
         out, _ = self.waypoint_attn(wp, wp, wp, attn_mask=mask, need_weights=False)
@@ -131,9 +156,12 @@ class Actor(nn.Module):
         modes = self.planning_head(wp).reshape(b, n, self.n_modes, 2).permute(0, 2, 1, 3)  # [B, M, n, 2]
         modes = modes + self.anchor.to(modes.dtype)
         idx = cmd.argmax(dim=-1)
-        mu = modes[torch.arange(b, device=wp.device), idx]  # [B, n, 2]
-        sigma = F.softplus(self.stochastic_head(wp).squeeze(-1)).clamp(self.sigma_min, self.sigma_max)
-        return {"mu": mu, "sigma": sigma, "modes": modes, "wp": wp}
+        rows = torch.arange(b, device=wp.device)
+        out = {"mu": modes[rows, idx], "modes": modes, "wp": wp}  # mu [B, n, 2]
+        if self.stochastic_head is not None:
+            raw = self.stochastic_head(wp)[rows, :, idx]  # [B, n, M] -> the commanded mode's [B, n]
+            out["sigma"] = F.softplus(raw).clamp(self.sigma_min, self.sigma_max)
+        return out
 
     def plan_from_waypoints(self, wp: Tensor, cmd: Tensor) -> dict[str, Tensor]:
         """``refine`` then ``heads``: the part of ``plan`` after the waypoint decoder."""
