@@ -22,6 +22,7 @@ from coirl.rl import (
     step_aware_sample,
     world_model_mse,
 )
+from coirl.rl.sampling import release_log_prob
 
 LOG2PI = math.log(2 * math.pi)
 
@@ -99,11 +100,53 @@ def test_logp_gradients_reach_mu_and_sigma_not_actions(sampler) -> None:
         torch.testing.assert_close(mu.grad, expect)
 
 
+@pytest.mark.parametrize("sampler", [step_aware_sample, naive_sample])
+def test_release_sampler_draws_the_same_actions_with_non_detached_arithmetic(sampler) -> None:
+    mu, sigma = _policy()
+    ours = sampler(mu, sigma, 8, generator=torch.Generator().manual_seed(4))
+    rel = sampler(mu, sigma, 8, generator=torch.Generator().manual_seed(4), estimator="release")
+    # same draws (mu + sqrt(sigma^2) eps through the Cholesky factor), detached for the rewards
+    torch.testing.assert_close(rel["actions"], ours["actions"], atol=1e-6, rtol=0)
+    assert rel["actions"].grad_fn is None
+    # MultivariateNormal(mu, sigma^2 I).log_prob: the isotropic density up to rounding
+    torch.testing.assert_close(rel["logp"], ours["logp"], atol=1e-4, rtol=1e-5)
+    ref = release_log_prob(rel["actions"], mu[:, None, None], sigma[:, None, None])
+    torch.testing.assert_close(ref, gaussian_log_prob(rel["actions"], mu[:, None, None], sigma[:, None, None]),
+                               atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("sampler", [step_aware_sample, naive_sample])
+def test_release_actor_gradient_is_zero_and_ours_is_not(sampler, dtype, tol) -> None:
+    """The release's arithmetic: log pi at reparameterised samples from the non-detached
+    mean, so (a - mu) / sigma = eps, and z-scored advantages cancel the -log sigma terms."""
+    grads = {}
+    for est in ("score_function", "release"):
+        mu, sigma = (t.detach().to(dtype).requires_grad_() for t in _policy())
+        out = sampler(mu, sigma, 32, generator=torch.Generator().manual_seed(5), estimator=est)
+        returns = torch.randn(out["logp"].shape, generator=torch.Generator().manual_seed(6), dtype=dtype)
+        actor_loss(out["logp"], group_zscore(returns, unbiased=est == "release")).backward()
+        grads[est] = (mu.grad.abs().max().item(), sigma.grad.abs().max().item())
+    assert min(grads["score_function"]) > 1e-3
+    assert grads["release"][0] == 0.0  # mu: a - mu = mu + L eps - mu and the mean steps cancel exactly
+    assert grads["release"][1] < tol  # sigma: only the group-constant -2 log sigma terms, times sum_g A_g = 0
+
+
+def test_group_zscore_unbiased_is_the_release_std() -> None:
+    x = torch.tensor([[1.0, 2.0, 4.0, 7.0]])
+    torch.testing.assert_close(group_zscore(x, unbiased=True), (x - x.mean()) / (x.std() + 1e-6))
+    torch.testing.assert_close(group_zscore(x, unbiased=True), group_zscore(x) * math.sqrt(3 / 4), rtol=1e-5, atol=0)
+    with pytest.raises(ValueError, match="groups of >= 2"):
+        group_zscore(torch.ones(2, 1), unbiased=True)
+
+
 def test_sampling_rejects_bad_shapes() -> None:
     with pytest.raises(ValueError, match="sigma must be"):
         step_aware_sample(torch.zeros(2, 6, 2), torch.ones(2, 5), 4)
     with pytest.raises(ValueError, match="mu must be"):
         naive_sample(torch.zeros(6, 2), torch.ones(6), 4)
+    with pytest.raises(ValueError, match="estimator 'exact'"):
+        naive_sample(torch.zeros(2, 6, 2), torch.ones(2, 6), 4, estimator="exact")
 
 
 def test_group_zscore() -> None:

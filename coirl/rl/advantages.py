@@ -3,6 +3,9 @@
 ADCGS: ``A_long = (sum r + gamma * V_ref(s'_hat)) - V(s)`` (eq. long-term advantage), then
 z-scored within each group of G samples (one group per sampled step for step-aware sampling).
 Naive PGGS ("w/o wm"): the z-scored immediate return.
+The std of the z-score is the biased one by default; the release (``torch.Tensor.std``,
+``compute_actor_loss``) uses the unbiased one, chosen with ``unbiased=True``
+(``pg_estimator="release"``).
 """
 
 from __future__ import annotations
@@ -10,17 +13,21 @@ from __future__ import annotations
 from torch import Tensor
 
 
-def group_zscore(x: Tensor, eps: float = 1e-6) -> Tensor:
-    """Z-score over the last dim: ``(x - mean) / (std + eps)`` with the biased std; ``[..., G] -> [..., G]``.
+def group_zscore(x: Tensor, eps: float = 1e-6, unbiased: bool = False) -> Tensor:
+    """Z-score over the last dim: ``(x - mean) / (std + eps)``; ``[..., G] -> [..., G]``.
 
+    The std is the biased one unless ``unbiased`` (the release's; needs G >= 2).
     A constant group gives zeros.
     """
+    if unbiased and x.shape[-1] < 2:
+        raise ValueError(f"group_zscore: the unbiased std needs groups of >= 2 samples, got {x.shape[-1]}")
     mean = x.mean(-1, keepdim=True)
-    std = x.std(-1, unbiased=False, keepdim=True)
+    std = x.std(-1, unbiased=unbiased, keepdim=True)
     return (x - mean) / (std + eps)
 
 
-def adcgs(returns: Tensor, v_s: Tensor, v_ref_next: Tensor, gamma: float = 0.5) -> dict[str, Tensor]:
+def adcgs(returns: Tensor, v_s: Tensor, v_ref_next: Tensor, gamma: float = 0.5,
+          unbiased: bool = False) -> dict[str, Tensor]:
     """Actor + dreaming critic with group sampling.
 
     ``returns [B, K, G]`` (sum of rewards of each sample), ``v_s [B]`` (learning critic on s),
@@ -36,9 +43,9 @@ def adcgs(returns: Tensor, v_s: Tensor, v_ref_next: Tensor, gamma: float = 0.5) 
         raise ValueError(f"adcgs: v_s must be [B={returns.shape[0]}], got {tuple(v_s.shape)}")
     target = returns + gamma * v_ref_next
     a_long = target - v_s[:, None, None]
-    return {"advantage": group_zscore(a_long), "target": target, "a_long": a_long}
+    return {"advantage": group_zscore(a_long, unbiased=unbiased), "target": target, "a_long": a_long}
 
 
-def pggs(returns: Tensor) -> dict[str, Tensor]:
+def pggs(returns: Tensor, unbiased: bool = False) -> dict[str, Tensor]:
     """Naive policy gradient with group sampling: ``advantage = group_zscore(returns)``, ``[B, K, G]``."""
-    return {"advantage": group_zscore(returns)}
+    return {"advantage": group_zscore(returns, unbiased=unbiased)}

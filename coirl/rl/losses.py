@@ -6,6 +6,8 @@ Every ``weight`` is an optional per-sample weight ``[B]`` (e.g. ``fut_valid_flag
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -37,12 +39,15 @@ def critic_loss(v_s: Tensor, target: Tensor, weight: Tensor | None = None) -> Te
     return _weighted_mean(err, weight)
 
 
-def bc_nll(mu: Tensor, sigma: Tensor, expert: Tensor, mask: Tensor) -> Tensor:
+def bc_nll(mu: Tensor, sigma: Tensor, expert: Tensor, mask: Tensor,
+           log_prob: Callable[[Tensor, Tensor, Tensor], Tensor] = gaussian_log_prob) -> Tensor:
     """BC regulariser ``L_bc = -sum_i log pi_i(a_i^e)``, masked, summed over steps, mean over batch.
 
-    ``mu, expert [B, n, 2]``, ``sigma, mask [B, n]`` -> scalar.
+    ``mu, expert [B, n, 2]``, ``sigma, mask [B, n]`` -> scalar. ``log_prob`` is the per-step
+    density (``sampling.LOG_PROBS``: the release's ``MultivariateNormal`` one with
+    ``pg_estimator="release"``, as its ``loss_rl_bc``).
     """
-    nll = -gaussian_log_prob(expert, mu, sigma)  # [B, n]
+    nll = -log_prob(expert, mu, sigma)  # [B, n]
     return (nll * mask.to(nll.dtype)).sum(-1).mean()
 
 
