@@ -67,23 +67,94 @@ def expand_configs(argv: list[str]) -> list[str]:
     return out
 
 
+# Library messages that say nothing about the user's run, silenced by message (issue 14:
+# "no library warning is printed with a code example"). Each: (regex, category, why harmless).
+QUIET_WARNINGS: tuple[tuple[str, type[Warning], str], ...] = (
+    (r"'set_vital' is deprecated", UserWarning,
+     "torchdata's StatefulDataLoader calls a torch telemetry API that torch deprecated; the "
+     "warning prints that library's source line and has no effect on loading"),
+    (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning,
+     "Lightning's own pytree helper uses a torch class torch deprecated; nothing the user can change"),
+)
+# Lightning's advertisements, logged at INFO on every run: not about the run.
+QUIET_LOG_PREFIXES: tuple[str, ...] = ("\N{ELECTRIC LIGHT BULB} Tip:",)
+
+
+def _quiet_libraries() -> None:
+    """Install the filters of :data:`QUIET_WARNINGS` and :data:`QUIET_LOG_PREFIXES` (idempotent)."""
+    import logging
+    import warnings
+
+    for regex, category, _why in QUIET_WARNINGS:
+        warnings.filterwarnings("ignore", message=regex, category=category)
+    log = logging.getLogger("lightning.pytorch.utilities.rank_zero")  # where rank_zero_info logs
+    if not any(isinstance(f, _DropPrefixes) for f in log.filters):
+        log.addFilter(_DropPrefixes(QUIET_LOG_PREFIXES))
+
+
+class _DropPrefixes:
+    """A logging filter that drops the records whose message starts with one of ``prefixes``."""
+
+    def __init__(self, prefixes: tuple[str, ...]) -> None:
+        self.prefixes = prefixes
+
+    def filter(self, record) -> bool:
+        return not str(record.getMessage()).startswith(self.prefixes)
+
+
+def _results_progress_bar():
+    """Lightning's tqdm bar, but the test bar ends its line when the test epoch ends.
+
+    ``CoIRLModule.on_test_epoch_end`` prints the results table; callbacks' epoch-end hooks
+    run before the module's, so closing the bar there puts the table's header on a line of
+    its own (otherwise it follows ``Testing DataLoader 0: 100%|...`` on the same line).
+    """
+    from lightning.pytorch.callbacks import TQDMProgressBar
+
+    class ResultsProgressBar(TQDMProgressBar):
+        def on_test_epoch_end(self, trainer, pl_module) -> None:
+            if self._test_progress_bar is not None:
+                self._test_progress_bar.close()  # on_test_end closes it again: a no-op in tqdm
+
+    return ResultsProgressBar()
+
+
 def _lightning_cli(argv: list[str]):
+    from lightning.pytorch.callbacks import ProgressBar
     from lightning.pytorch.cli import LightningCLI
 
     from coirl.datamodules import NuScenesDataModule
     from coirl.module import CoIRLModule
 
+    _quiet_libraries()
+
     class CoIRLCLI(LightningCLI):
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
+
+        def _prepare_subcommand_parser(self, klass, subcommand: str, **kwargs):
+            """``coirl test`` prints our results table only: Lightning's metric box (``verbose``)
+            repeats it as 40 unsorted lines. ``--verbose true`` brings it back."""
+            parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
+            if subcommand == "test":
+                parser.set_defaults(verbose=False)
+            return parser
+
+        def _instantiate_trainer(self, config: dict, callbacks: list):
+            """The default progress bar is :func:`_results_progress_bar` (one the config names wins)."""
+            given = config.get("callbacks") or []
+            named = [*callbacks, *(given if isinstance(given, list) else [given])]
+            if config.get("enable_progress_bar") is not False and not any(isinstance(c, ProgressBar) for c in named):
+                callbacks = [*callbacks, _results_progress_bar()]
+            return super()._instantiate_trainer(config, callbacks)
 
         def _set_seed(self) -> None:  # runs first after parsing: check inputs before anything prints
             _check_inputs(self.config[self.subcommand] if self.subcommand else self.config)
             super()._set_seed()
 
         def after_fit(self) -> None:
-            if self.config[self.subcommand].get("test_after_fit"):
-                self.trainer.test(self.model, datamodule=self.datamodule)
+            if self.config[self.subcommand].get("test_after_fit"):  # our table only, as `coirl test`
+                self.trainer.test(self.model, datamodule=self.datamodule, verbose=False)
 
     saved, sys.argv = sys.argv, sys.argv[:1]  # the expanded args replace the command line
     try:

@@ -221,3 +221,13 @@ def test_bad_config_and_batch_errors():
         compute_rewards(torch.zeros(1, 2, 6, 2), b, RewardConfig())
     with pytest.raises(ValueError, match="traj"):
         compute_rewards(torch.zeros(1, 6, 2), _batch(torch.zeros(1, 6, 2)), RewardConfig())
+
+
+def test_paper_config_reward_is_the_release_behaviour():
+    import yaml
+
+    from tests.conftest import REPO
+
+    cfg = RewardConfig(**yaml.safe_load((REPO / "configs/coirl.yaml").read_text())["model"]["reward"])
+    assert (cfg.collision_agents, cfg.ignore_expert_collisions, cfg.ignore_expert_off_road) == ("metric", True, True)
+    assert (RewardConfig().collision_agents, RewardConfig().ignore_expert_off_road) == ("metric", True)
