@@ -1,0 +1,49 @@
+"""What the demo prints (issue 14): the results table intact, no Lightning metric box, no
+library warnings with code examples, no Lightning advertisements."""
+
+from __future__ import annotations
+
+import logging
+import re
+import warnings
+
+from coirl.cli import QUIET_LOG_PREFIXES, QUIET_WARNINGS, _quiet_libraries
+from coirl.cli import run as main
+from coirl.report import COLUMNS
+from tests.conftest import cli_args
+
+
+def _quiet(message: str) -> bool:
+    return any(re.search(regex, message) for regex, _, _ in QUIET_WARNINGS)
+
+
+def test_quiet_filters_drop_only_the_listed_messages():
+    _quiet_libraries()
+    log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    with warnings.catch_warnings(record=True) as seen:
+        # catch_warnings keeps the filters installed above; "always" goes last, after them
+        warnings.filterwarnings("always", message="other")
+        warnings.warn("'set_vital' is deprecated, please do not call", UserWarning)
+        warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated, use ...", FutureWarning)
+        warnings.warn("other message", UserWarning)
+    assert [str(w.message) for w in seen] == ["other message"]
+    keep = logging.LogRecord(log.name, logging.INFO, __file__, 1, "Seed set to 0", None, None)
+    tip = logging.LogRecord(log.name, logging.INFO, __file__, 1, QUIET_LOG_PREFIXES[0] + " install x", None, None)
+    assert [log.filter(r) for r in (keep, tip)] == [True, False]
+
+
+def test_fit_then_test_prints_only_our_table(tiny_world, tmp_path, capsys, caplog, recwarn):
+    caplog.set_level(logging.INFO)
+    main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=(
+        "--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "true",
+        "--model.test_output", str(tmp_path / "test.json")))])
+    out = capsys.readouterr()
+    lines = (out.out + out.err).split("\n")  # not splitlines: a bar's \r on the header line counts as broken
+    header = [line for line in lines if "L2_avg" in line and "planner" in line]
+    assert len(header) == 1 and header[0].split() == ["planner", *COLUMNS] and header[0].startswith("planner")
+    assert any(line.startswith("IL actor (deployed)") for line in lines)
+    assert not any("Test metric" in line or line.startswith("\u2500" * 10) for line in lines)  # Lightning's box
+    assert not [str(w.message) for w in recwarn if _quiet(str(w.message))]
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("GPU available") for m in messages)  # Lightning's info lines are still shown
+    assert not any(m.startswith(QUIET_LOG_PREFIXES) for m in messages)
