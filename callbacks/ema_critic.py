@@ -24,10 +24,14 @@ class EMACritic(pl.Callback):
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         if getattr(pl_module, "critic", None) is None or getattr(pl_module, "reference_critic", None) is None:
+            if getattr(pl_module, "rl_name", None) is not None:
+                return  # an RL method without a critic (pggs, "w/o wm"): nothing to average
             raise ValueError("EMACritic needs a module with `critic` and `reference_critic` (a strategy with an RL actor)")
 
     @torch.no_grad()
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if getattr(pl_module, "critic", None) is None:
+            return
         ema_update(pl_module.reference_critic, pl_module.critic, self.decay)
         self.updates += 1
 

@@ -27,8 +27,27 @@ channels before the backbone; ``"tokens"`` encodes every past frame and fuses th
 tokens with a Linear layer. Frame T-3 of the world-model loss gets its own past frames
 (``img_prev_past``), so both fusions see real motion on both frames.
 
-Every step does ONE backward of the sum of the active losses, so plain DDP
-works without ``find_unused_parameters`` tricks (REFERENCE section 5).
+Frame T-3 (paper s.3.1; REFERENCE s.1) is perceived once per step (encoder once, each
+actor that needs it once) and serves the world-model loss and, with ``prev_frame_loss``
+(default, as both releases), its own supervision: L_imi of the IL actor's T-3 plan
+(``imi_prev``, the releases' ``prev_frame_loss_waypoint``) and beta L_bc of the RL actor
+on T-3 (``bc_prev``, CoIRL-AD's ``prev_frame_loss_rl_bc``). Which actor is the IL and
+which the RL one follows ``il_name`` / ``rl_name`` and ``active_losses``.
+
+Policy gradient (``pg_estimator``): ``score_function`` (default) is the paper's equation,
+log pi at detached samples; ``release`` reproduces the authors' arithmetic (rsample, log_prob
+of the non-detached group, unbiased z-score), whose actor loss has zero gradient, so its RL
+actor learns from beta L_bc and the competition only (:mod:`coirl.rl.sampling` gives the
+details). PPO-lite samples the behaviour policy and supports ``score_function`` only.
+
+Every step does ONE backward of the sum of the active losses. Plain DDP (no
+``find_unused_parameters``) needs every built parameter to take part in it, so only what a
+loss reads is built: the stochastic head only on the actor an RL loss reads, the waypoint
+attention only with a mask, the critic only for the RL methods that read it, ``q_fuse`` only
+for CQL. Steps that train a subset (``interval``, ``two_stage``, RL off before
+``rl_start_step``) touch the idle parameters with a zero-weighted term under DDP and clear
+their gradients again before the optimiser step (:meth:`CoIRLModule.touch_idle_parameters`),
+so every rank, and a single process, steps exactly the same parameters (REFERENCE section 5).
 """
 
 from __future__ import annotations
@@ -50,7 +69,7 @@ from coirl.model import Actor, Critic, ImageEncoder, LatentWorldModel
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
 from coirl.rl import losses as L
-from coirl.rl.sampling import gaussian_log_prob, naive_sample, step_aware_sample
+from coirl.rl.sampling import ESTIMATORS, LOG_PROBS, gaussian_log_prob, naive_sample, step_aware_sample
 from coirl.schedule import warmup_cosine
 
 STRATEGIES = ("decoupled", "loss_merging", "interval", "two_stage", "pure_il", "pure_rl")
@@ -59,6 +78,26 @@ SAMPLINGS = ("step_aware", "naive")
 NAN_POLICIES = ("raise", "skip")
 TEMPORAL_FUSIONS = ("early", "tokens")
 PLAN_ANCHORS = ("none", "mean")
+PG_ESTIMATORS = ESTIMATORS
+CRITIC_METHODS = ("adcgs", "ppo_lite", "cql")  # the RL methods that read a critic (pggs does not)
+
+
+def _reached_leaves(loss: Tensor) -> set[int]:
+    """``id``s of the leaf tensors (parameters) into which ``loss``'s backward accumulates
+    gradients: a walk over its autograd graph."""
+    seen: set = set()
+    stack = [loss.grad_fn]
+    leaves: set[int] = set()
+    while stack:
+        fn = stack.pop()
+        if fn is None or fn in seen:
+            continue
+        seen.add(fn)
+        var = getattr(fn, "variable", None)  # AccumulateGrad nodes hold their leaf
+        if var is not None:
+            leaves.add(id(var))
+        stack.extend(nxt for nxt, _ in fn.next_functions)
+    return leaves
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -94,12 +133,14 @@ class CoIRLModule(pl.LightningModule):
         sigma_min: float = 0.2,
         sigma_max: float = 5.0,
         plan_anchor: str = "none",
+        prev_frame_loss: bool = True,
         # integration and RL (paper s.3.3-3.4, Appendix)
         strategy: str = "decoupled",
         rl_start_step: int = 0,
         rl_init_from_il: bool = False,
         rl_method: str = "adcgs",
         sampling: str = "step_aware",
+        pg_estimator: str = "score_function",
         group_size: int = 32,
         alpha: float = 0.2,
         wm_state_grad: bool = True,
@@ -134,6 +175,14 @@ class CoIRLModule(pl.LightningModule):
         _check_choice("nan_policy", nan_policy, NAN_POLICIES)
         _check_choice("temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)
         _check_choice("plan_anchor", plan_anchor, PLAN_ANCHORS)
+        _check_choice("pg_estimator", pg_estimator, PG_ESTIMATORS)
+        if pg_estimator == "release" and rl_method == "ppo_lite":
+            raise ValueError("model.pg_estimator='release' takes log pi at reparameterised samples of the current "
+                             "policy; model.rl_method='ppo_lite' samples the behaviour policy: use pg_estimator "
+                             "score_function with it")
+        if pg_estimator == "release" and group_size < 2:
+            raise ValueError(f"model.pg_estimator='release' z-scores with the unbiased std: model.group_size must be "
+                             f">= 2, got {group_size}")
         if plan_anchor == "mean" and n_modes != 3:
             raise ValueError(f"model.plan_anchor='mean' needs n_modes=3 (one mean trajectory per command), got {n_modes}")
         if num_past_frames < 0:
@@ -190,19 +239,19 @@ class CoIRLModule(pl.LightningModule):
                     sigma_min=sigma_min,
                     sigma_max=sigma_max,
                     latent=latent,
+                    stochastic=n == self.rl_name,  # a sigma head only where an RL loss reads it
                 )
                 for n in names
             }
         )
         if rl_init_from_il and {"il", "rl"} <= set(names):
-            # same starting point, so the competition's weight averaging interpolates within one basin
-            self.actors["rl"].load_state_dict(self.actors["il"].state_dict())
+            self.copy_il_into_rl()
         self.temporal = (nn.Linear(embed_dims * (num_past_frames + 1), embed_dims)
                          if num_past_frames > 0 and temporal_fusion == "tokens" else None)
         self.world_model = LatentWorldModel(
             embed_dims=embed_dims, n_steps=n_steps, num_layers=wm_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout
         )
-        if self.rl_name is not None:
+        if self.rl_name is not None and rl_method in CRITIC_METHODS:
             self.critic = Critic(embed_dims=embed_dims, num_layers=critic_layers, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout)
             self.reference_critic = copy.deepcopy(self.critic).requires_grad_(False)
         else:
@@ -225,6 +274,7 @@ class CoIRLModule(pl.LightningModule):
                     protocol=metric_protocol, averaging=metric_averaging, prefix=f"{stage}/{name}/"
                 )
         self.skipped_steps = 0
+        self._idle_cache: dict[tuple[str, ...], list[nn.Parameter]] = {}  # touch_idle_parameters
         self._figure_sample: dict[str, Any] | None = None
         self._test_records: dict[str, dict[str, Any]] = {}
 
@@ -278,37 +328,77 @@ class CoIRLModule(pl.LightningModule):
         a = self.hparams.deploy_actor
         return self.perceive(a, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))["mu"]
 
+    def copy_il_into_rl(self) -> None:
+        """Start the RL actor as the IL actor (``rl_init_from_il``): same starting point, so the
+        competition's weight averaging interpolates within one basin. Copies every tensor the
+        two actors share; the RL actor's own (the stochastic head, and the waypoint attention
+        when only the RL actor has a mask) keep their initialisation."""
+        il, rl = self.actors["il"], self.actors["rl"]
+        own = set(rl.state_dict()) - set(il.state_dict())
+        if any(not k.startswith(("stochastic_head.", "waypoint_attn.")) for k in own):
+            raise RuntimeError(f"rl_init_from_il: the RL actor has tensors the IL actor lacks: {sorted(own)}")
+        shared = {k: v for k, v in il.state_dict().items() if k in rl.state_dict()}
+        rl.load_state_dict(shared, strict=False)
+
     # ----------------------------------------------------------------- losses
-    def il_losses(self, batch: dict, cur: dict, name: str) -> dict[str, Tensor]:
-        """L_IL = L_imi + alpha L_wm (paper s.3.1) for actor ``name``; ``cur`` is its output on frame T."""
-        out = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"])}
-        out["wm"] = self.wm_loss(batch, cur, name)
+    def perceive_prev(self, batch: dict, names: list[str]) -> dict[str, dict]:
+        """Frame T-3 for each actor of ``names``: the encoder runs once, each actor once.
+
+        Uses ``img_prev`` (and ``img_prev_past``), ``lidar2img_prev``, ``ego_fut_cmd_prev``;
+        returns ``{name: perceive(...)}`` (tokens ``[B, N_t, D]``, mu ``[B, n, 2]``, ...).
+        """
+        if not names:
+            return {}
+        frames = self.encode_frames(batch["img_prev"], batch.get("img_prev_past"))
+        return {n: self.perceive(n, None, batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], frames=frames)
+                for n in names}
+
+    def il_losses(self, batch: dict, cur: dict, prev: dict) -> dict[str, Tensor]:
+        """L_IL = L_imi + alpha L_wm (paper s.3.1), and with ``prev_frame_loss`` L_imi on frame T-3.
+
+        ``cur`` / ``prev`` are the IL actor's outputs on frames T and T-3. ``imi_prev`` is the
+        L1 of the T-3 plan against T-3's own expert future (``ego_fut_trajs_prev``,
+        ``ego_fut_masks_prev``), weight 1 like L_imi: the releases' ``prev_frame_loss_waypoint``
+        (LAW.py / CoIRL.py ``obtain_history_feat``). It is applied to every sample, as in the
+        releases: at a scene start (``has_prev`` False) the dataset repeats frame T as T-3
+        (``prepare_train_data`` keeps the current example), so that sample's frame-T loss
+        counts twice.
+        """
+        out = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"]),
+               "wm": self.wm_loss(cur, prev)}
+        if self.hparams.prev_frame_loss:
+            out["imi_prev"] = L.imitation_l1(prev["mu"], batch["ego_fut_trajs_prev"], batch["ego_fut_masks_prev"])
         return out
 
-    def wm_loss(self, batch: dict, cur: dict, name: str) -> Tensor:
+    def wm_loss(self, cur: dict, prev: dict) -> Tensor:
         """L_wm: WM(s_{T-3}, tau_{T-3}) ~ s_T.detach() at the 1.5 s horizon (paper s.3.1, LAW).
 
-        With ``wm_state_grad`` (LAW) the loss also trains the perception through the tokens
-        s_{T-3}; without it the world model reads them detached, so L_wm cannot pull the
-        tokens towards sample-independent (trivially predictable) values. tau_{T-3} is never
-        detached (REFERENCE s.1).
+        ``cur`` / ``prev``: one actor's outputs on frames T and T-3. With ``wm_state_grad``
+        (LAW) the loss also trains the perception through the tokens s_{T-3}; without it the
+        world model reads them detached, so L_wm cannot pull the tokens towards
+        sample-independent (trivially predictable) values. tau_{T-3} is never detached
+        (REFERENCE s.1).
         """
-        prev = self.perceive(name, batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"],
-                             batch.get("img_prev_past"))
         state = prev["tokens"] if self.hparams.wm_state_grad else prev["tokens"].detach()
         pred = self.world_model(state, prev["mu"])
         return L.world_model_mse(pred, cur["tokens"].detach())
 
-    def rl_losses(self, batch: dict, cur: dict) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    def rl_losses(self, batch: dict, cur: dict, prev: dict | None = None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """L_RL = L_act + L_cri + beta L_bc (paper s.3.3) for the RL actor's output ``cur``.
 
+        ``prev`` (the RL actor on frame T-3, given with ``prev_frame_loss``) adds ``bc_prev``,
+        L_bc of T-3's policy against T-3's expert (the release's ``prev_frame_loss_rl_bc``,
+        weighted beta like L_bc by the caller; every sample, as :meth:`il_losses` explains).
         Returns (losses, diagnostics). Group sampling gives ``K`` groups of
         ``G`` trajectories: K = n (step-aware) or 1 (naive).
         """
         hp = self.hparams
         mu, sigma = cur["mu"], cur["sigma"]
         B, n, _ = mu.shape
-        sample = step_aware_sample if hp.sampling == "step_aware" else naive_sample
+        sampler = step_aware_sample if hp.sampling == "step_aware" else naive_sample
+        sample = lambda m, s, g: sampler(m, s, g, estimator=hp.pg_estimator)  # noqa: E731
+        release = hp.pg_estimator == "release"  # the release z-scores with the unbiased std
+        log_prob = LOG_PROBS[hp.pg_estimator]
         if self.behaviour_actor is not None:
             # PPO-lite: roll out the behaviour policy (previous iterate), score under the current one
             feats, hw, h_w = cur["frames"]["feats"], cur["frames"]["hw"], cur["frames"]["img_hw"]
@@ -334,19 +424,22 @@ class CoIRLModule(pl.LightningModule):
             **{f"reward_{k}": v.mean() for k, v in terms.items() if k != "reward"},
             **{f"sigma_step{i + 1}": sigma[:, i].mean() for i in range(n)},
         }
-        losses: dict[str, Tensor] = {"bc": L.bc_nll(mu, sigma, batch["ego_fut_trajs"], batch["ego_fut_masks"])}
+        losses: dict[str, Tensor] = {"bc": L.bc_nll(mu, sigma, batch["ego_fut_trajs"], batch["ego_fut_masks"], log_prob)}
+        if prev is not None:
+            losses["bc_prev"] = L.bc_nll(prev["mu"], prev["sigma"], batch["ego_fut_trajs_prev"],
+                                         batch["ego_fut_masks_prev"], log_prob)
         method = hp.rl_method
         if method in ("adcgs", "ppo_lite"):
             v_s = self.critic(state)  # [B]
             with torch.no_grad():
                 s_next = self.world_model(state.unsqueeze(1).unsqueeze(1).expand(B, K, G, *state.shape[1:]), actions)
                 v_next = self.reference_critic(s_next)  # [B, K, G]
-            a = adv_fns.adcgs(returns, v_s.detach(), v_next, hp.gamma)
+            a = adv_fns.adcgs(returns, v_s.detach(), v_next, hp.gamma, unbiased=release)
             losses["cri"] = hp.critic_weight * L.critic_loss(v_s, a["target"])
             diag.update(v_s=v_s.mean(), v_ref_next=v_next.mean())
             advantage = a["advantage"]
         else:
-            advantage = adv_fns.pggs(returns)["advantage"]
+            advantage = adv_fns.pggs(returns, unbiased=release)["advantage"]
         if method == "ppo_lite":
             losses["act"] = L.ppo_lite_loss(logp, logp_old, advantage, clip=hp.ppo_clip)
         elif method == "cql":
@@ -359,7 +452,7 @@ class CoIRLModule(pl.LightningModule):
             losses["cri"] = hp.critic_weight * (
                 (q_expert - expert_ret).pow(2).mean() + L.cql_penalty(q_expert, q_samp, hp.cql_alpha)
             )
-            advantage = adv_fns.group_zscore(q_samp.detach().reshape(B, K, G))
+            advantage = adv_fns.group_zscore(q_samp.detach().reshape(B, K, G), unbiased=release)
             losses["act"] = L.actor_loss(logp, advantage)
             diag.update(v_s=q_expert.mean())
         else:
@@ -388,36 +481,80 @@ class CoIRLModule(pl.LightningModule):
         return True, step >= self.hparams.rl_start_step
 
     # --------------------------------------------------------------- training
+    def wm_owner(self, il_on: bool) -> str | None:
+        """The actor whose T-3 tokens and plan train the world model this step, or None (no L_wm):
+        the IL actor while L_IL is on; otherwise the world model keeps learning for imagination
+        in pure RL and in the two-stage RL stage (the one actor), and rests in interval RL steps."""
+        if il_on and self.il_name is not None:
+            return self.il_name
+        if self.il_name is None or self.hparams.strategy == "two_stage":
+            return self.il_name or self.rl_name
+        return None
+
     def compute_losses(self, batch: dict, step: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, dict]]:
-        """The active, weighted losses of iteration ``step``: (parts, diagnostics, actor outputs)."""
+        """The active, weighted losses of iteration ``step``: (parts, diagnostics, actor outputs on frame T).
+
+        Parts: ``imi``, ``wm``, ``imi_prev`` (IL side), ``act``, ``cri``, ``bc``, ``bc_prev`` (RL
+        side); the ``*_prev`` terms with ``prev_frame_loss``. Frame T-3 is encoded once and run
+        through each actor that a T-3 term reads.
+        """
         hp = self.hparams
         il_on, rl_on = self.active_losses(step)
-        outs: dict[str, dict] = {}
+        il_on, rl_on = il_on and self.il_name is not None, rl_on and self.rl_name is not None
         frames = self.encode_frames(batch["img"], batch.get("img_past"))  # once, shared by the actors
-        for name in self.actors:
-            outs[name] = self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)
+        outs = {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)
+                for name in self.actors}
+        wm_owner = self.wm_owner(il_on)
+        rl_prev = self.rl_name if rl_on and hp.prev_frame_loss else None
+        prev = self.perceive_prev(batch, sorted({n for n in (wm_owner, rl_prev) if n is not None}))
         parts: dict[str, Tensor] = {}
         diag: dict[str, Tensor] = {}
-        if il_on and self.il_name is not None:
-            il = self.il_losses(batch, outs[self.il_name], self.il_name)
+        if il_on:
+            il = self.il_losses(batch, outs[self.il_name], prev[self.il_name])
             parts["imi"] = il["imi"]
             parts["wm"] = hp.alpha * il["wm"]
-        elif self.il_name is None or hp.strategy == "two_stage":
-            # the world model must keep learning for imagination (pure RL, RL stage)
-            wm_owner = self.il_name or self.rl_name
-            parts["wm"] = hp.alpha * self.wm_loss(batch, outs[wm_owner], wm_owner)
-        if rl_on and self.rl_name is not None:
-            rl, diag = self.rl_losses(batch, outs[self.rl_name])
+            if "imi_prev" in il:
+                parts["imi_prev"] = il["imi_prev"]
+        elif wm_owner is not None:
+            parts["wm"] = hp.alpha * self.wm_loss(outs[wm_owner], prev[wm_owner])
+        if rl_on:
+            rl, diag = self.rl_losses(batch, outs[self.rl_name], prev.get(rl_prev) if rl_prev else None)
             parts["act"] = hp.rl_weight * rl["act"]
             parts["cri"] = rl.get("cri", torch.zeros((), device=self.device))
             parts["bc"] = hp.rl_weight * hp.beta * rl["bc"]
+            if "bc_prev" in rl:
+                parts["bc_prev"] = hp.rl_weight * hp.beta * rl["bc_prev"]
         return parts, diag, outs
+
+    def touch_idle_parameters(self, total: Tensor, kind: tuple[str, ...] | None = None) -> tuple[Tensor, list[nn.Parameter]]:
+        """Make every trainable parameter take part in the backward of ``total`` (plain DDP).
+
+        The parameters that ``total``'s autograd graph does not reach (a strategy's idle side
+        this step, e.g. the world model in an interval RL step) get a zero-weighted term,
+        ``total + 0 * sum_p p.sum()``, so DDP without ``find_unused_parameters`` sees them all.
+        Returns (the new total, the idle parameters): the caller sets their ``grad`` back to
+        None after the backward, so AdamW skips them exactly as in a single process.
+        ``kind`` (the names of the step's loss parts) caches the graph walk: the same parts
+        build the same graph (the walk costs tens of ms).
+        """
+        idle = self._idle_cache.get(kind) if kind is not None else None
+        if idle is None:
+            reached = _reached_leaves(total)
+            idle = [p for p in self.parameters() if p.requires_grad and id(p) not in reached]
+            if kind is not None:
+                self._idle_cache[kind] = idle
+        if idle:
+            total = total + 0.0 * torch.stack([p.sum() for p in idle]).sum()
+        return total, idle
 
     def training_step(self, batch: dict, batch_idx: int) -> dict:
         hp = self.hparams
         step = self.global_step
         parts, diag, outs = self.compute_losses(batch, step)
         total = sum(parts.values())
+        idle: list[nn.Parameter] = []
+        if self.trainer.world_size > 1:
+            total, idle = self.touch_idle_parameters(total, kind=tuple(sorted(parts)))
 
         finite = torch.isfinite(total.detach())
         bad = self.trainer.strategy.reduce_boolean_decision(not bool(finite), all=False)
@@ -432,6 +569,8 @@ class CoIRLModule(pl.LightningModule):
             self.skipped_steps += 1
         else:
             self.manual_backward(total)
+            for p in idle:
+                p.grad = None  # zero-weighted DDP touch only: not a step of these parameters
             for opt in optimizers:
                 if hp.grad_clip:
                     self.clip_gradients(opt, gradient_clip_val=hp.grad_clip, gradient_clip_algorithm="norm")
@@ -442,8 +581,8 @@ class CoIRLModule(pl.LightningModule):
             for opt in optimizers[1:]:
                 opt.optimizer.step()
         if self.behaviour_actor is not None and self.rl_name is not None:
+            self.behaviour_actor.set_mask(self.actors[self.rl_name].mask)  # first: it builds or drops the attention
             self.behaviour_actor.load_state_dict(self.actors[self.rl_name].state_dict())
-            self.behaviour_actor.set_mask(self.actors[self.rl_name].mask)
         if bad:
             optimizers[0].step()  # all grads are None: a no-op that still advances global_step
         schedulers = self.lr_schedulers()
@@ -469,7 +608,7 @@ class CoIRLModule(pl.LightningModule):
         return {
             "loss": total.detach(),
             "plans": {n: o["mu"].detach() for n, o in outs.items()},
-            "sigma": {n: o["sigma"].detach() for n, o in outs.items()},
+            "sigma": {n: o["sigma"].detach() for n, o in outs.items() if "sigma" in o},
             "diag": {k: v.detach() for k, v in diag.items()},
         }
 
@@ -575,6 +714,7 @@ class CoIRLModule(pl.LightningModule):
         torch.set_flush_denormal(True)
 
     def on_fit_start(self) -> None:
+        self._idle_cache = {}  # callbacks' setup may have built or dropped parameters (CausalMask)
         self._load_mean_table()
 
     def on_validation_start(self) -> None:

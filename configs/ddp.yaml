@@ -4,6 +4,6 @@
 trainer:
   accelerator: gpu
   devices: 8
-  strategy: ddp_find_unused_parameters_true  # the IL actor's sigma head and, with mask none, the waypoint attention get no gradient; interval/two-stage steps touch subsets
+  strategy: ddp  # plain DDP: every built parameter gets a gradient; steps that train a subset (interval, two-stage) touch the idle ones with a zero-weighted term (CoIRLModule.touch_idle_parameters)
   precision: bf16-mixed
   sync_batchnorm: false

@@ -26,6 +26,7 @@ fut_valid_flag         [B] bool                    all n steps exist
 ego_fut_cmd            [B, 3] float32              one-hot [right, left, straight]
 ego_his_trajs          [B, 2, 2] float32           two past per-step displacements, oldest first
 ego_fut_trajs_prev     [B, n, 2] float32           expert displacements at T-3
+ego_fut_masks_prev     [B, n] float32              1 where T-3's future step exists (its supervision)
 ego_fut_cmd_prev       [B, 3] float32              command at T-3
 agent_boxes            [B, A, 5] float32           agents at T
 agent_fut_boxes        [B, A, n, 5] float32        agents at T+1..T+n (absolute, frame T)

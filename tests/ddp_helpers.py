@@ -25,15 +25,23 @@ def state_digest(module: torch.nn.Module) -> str:
 
 
 class RankDigests(pl.Callback):
-    """At the end of fit every rank contributes its weight digest; rank 0 writes them all."""
+    """At the end of fit every rank contributes its weight digest (and the competition's record,
+    if there is one); rank 0 writes them all. ``watch`` names submodules whose digest is also
+    recorded after every training step (``steps``: one list of digests per step)."""
 
-    def __init__(self, out: str) -> None:
+    def __init__(self, out: str, watch: tuple[str, ...] = ()) -> None:
         self.out = out
+        self.watch = watch
+        self.steps: list[list[str]] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if self.watch:
+            self.steps.append([state_digest(getattr(pl_module, name)) for name in self.watch])
 
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        comp = next(c for c in trainer.callbacks if type(c).__name__ == "Competition")
-        mine = {"rank": trainer.global_rank, "digest": state_digest(pl_module), "comparisons": comp.comparisons,
-                "history": comp.history}
+        comp = next((c for c in trainer.callbacks if type(c).__name__ == "Competition"), None)
+        mine = {"rank": trainer.global_rank, "digest": state_digest(pl_module), "steps": self.steps,
+                "comparisons": comp.comparisons if comp else None, "history": comp.history if comp else None}
         gathered = [None] * trainer.world_size
         torch.distributed.all_gather_object(gathered, mine)
         if trainer.is_global_zero:

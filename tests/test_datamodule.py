@@ -145,6 +145,8 @@ def test_past_frames_and_prev(root):
     torch.testing.assert_close(b["lidar2img_prev"][1], ds[0]["lidar2img"])
     torch.testing.assert_close(b["lidar2img_prev"][0], b["lidar2img"][0])
     torch.testing.assert_close(b["ego_fut_trajs_prev"][1], ds[0]["ego_fut_trajs"])
+    torch.testing.assert_close(b["ego_fut_masks_prev"][1], ds[0]["ego_fut_masks"])  # T-3's supervision
+    torch.testing.assert_close(b["ego_fut_masks_prev"][0], b["ego_fut_masks"][0])  # scene start: T-3 := T
 
 
 def test_lidar2img_projects_known_point_after_resize(root):

@@ -1,5 +1,7 @@
-"""Two CPU ranks (gloo, ddp_spawn): the competition fires every step, weights stay bit-identical
-across ranks, and DDP validation metrics equal a single-process validation on the same data."""
+"""Two CPU ranks (gloo, ddp_spawn, plain DDP: no ``find_unused_parameters``): the competition
+fires every step, weights stay bit-identical across ranks, and DDP validation metrics equal a
+single-process validation on the same data. ``static_graph`` works too, also for a strategy
+whose steps train different subsets (interval)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import json
 
 import lightning.pytorch as pl
 import pytest
+from lightning.pytorch.strategies import DDPStrategy
 
 from coirl.callbacks import Competition, EMACritic
 from coirl.datamodules import NuScenesDataModule
@@ -19,8 +22,9 @@ def _dm(world) -> NuScenesDataModule:
     return NuScenesDataModule(dataroot=str(world), image_size=(64, 36), batch_size=2)
 
 
-def _trainer(devices: int, root=None, **kw) -> pl.Trainer:
-    strategy = "ddp_spawn_find_unused_parameters_true" if devices > 1 else "auto"
+def _trainer(devices: int, root=None, static_graph: bool = False, **kw) -> pl.Trainer:
+    # plain DDP: every parameter must get a gradient in every step (no find_unused_parameters)
+    strategy = DDPStrategy(start_method="spawn", static_graph=static_graph) if devices > 1 else "auto"
     return pl.Trainer(accelerator="cpu", devices=devices, strategy=strategy, logger=False, enable_progress_bar=False,
                       enable_model_summary=False, enable_checkpointing=False, default_root_dir=root, **kw)
 
@@ -58,7 +62,7 @@ def test_ddp_holdout_competition_scores_shards_and_keeps_ranks_identical(tiny_wo
     digests = tmp_path / "digests.json"
     comp = Competition(every_n_steps=1, min_gap=-1.0, max_gap=1e9, p=0.5, score="l2", score_on="holdout")
     dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), batch_size=2, holdout_scenes=1)
-    trainer = _trainer(2, root=str(tmp_path), max_steps=2, limit_val_batches=0,
+    trainer = _trainer(2, root=str(tmp_path), static_graph=True, max_steps=2, limit_val_batches=0,
                        callbacks=[EMACritic(), comp, RankDigests(str(digests))])
     trainer.fit(model, datamodule=dm)
     ranks = json.loads(digests.read_text())
@@ -66,3 +70,23 @@ def test_ddp_holdout_competition_scores_shards_and_keeps_ranks_identical(tiny_wo
     assert ranks[0]["history"] == ranks[1]["history"]  # decided on the all-reduced shard scores
     assert all(h["score_il"] < 0 and h["score_rl"] < 0 and h["action"] == "merge" for h in ranks[0]["history"])
     assert ranks[0]["digest"] == ranks[1]["digest"], "weights differ across ranks"
+
+
+@pytest.mark.timeout(600)
+def test_ddp_interval_trains_alternating_subsets_with_a_static_graph(tiny_world, tmp_path):
+    """Interval: step 0 trains the IL side (not the sigma head, not the critic), step 1 the RL
+    side (not the world model). The idle side is touched with zero weight and then left
+    without gradient, so AdamW does not move it (momentum, weight decay) on any rank."""
+    pl.seed_everything(0)
+    model = CoIRLModule(**TINY, strategy="interval", warmup_steps=2)
+    digests = tmp_path / "digests.json"
+    start = [state_digest(model.world_model), state_digest(model.critic)]
+    trainer = _trainer(2, root=str(tmp_path), static_graph=True, max_steps=3, limit_val_batches=0,
+                       callbacks=[EMACritic(), RankDigests(str(digests), watch=("world_model", "critic"))])
+    trainer.fit(model, datamodule=_dm(tiny_world))
+    ranks = json.loads(digests.read_text())
+    assert ranks[0]["digest"] == ranks[1]["digest"], "weights differ across ranks"
+    (wm0, cri0), (wm1, cri1), (wm2, cri2) = ranks[0]["steps"]
+    assert wm0 != start[0] and cri0 == start[1]  # IL step: world model trained, critic idle
+    assert wm1 == wm0 and cri1 != cri0  # RL step: critic trained, world model idle
+    assert wm2 != wm1 and cri2 == cri1

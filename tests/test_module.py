@@ -40,6 +40,10 @@ def _outputs(m: CoIRLModule, batch: dict) -> dict:
     return {n: m.perceive(n, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"]) for n in m.actors}
 
 
+def _il_losses(m: CoIRLModule, batch: dict) -> dict:
+    return m.il_losses(batch, _outputs(m, batch)["il"], m.perceive_prev(batch, ["il"])["il"])
+
+
 def test_actor_loss_reaches_rl_actor_and_backbone_only():
     m = tiny_module()
     b = make_batch()
@@ -68,7 +72,7 @@ def test_bc_loss_reaches_rl_actor_and_backbone():
 def test_world_model_loss_reaches_world_model_and_il_side_only():
     m = tiny_module()
     b = make_batch()
-    il = m.il_losses(b, _outputs(m, b)["il"], "il")
+    il = _il_losses(m, b)
     g = _grads(m, il["wm"])
     assert g == {"backbone": True, "il": True, "rl": False, "critic": False, "wm": True, "ref": False}
 
@@ -79,7 +83,7 @@ def test_world_model_loss_reaches_perception_through_the_state_only_with_wm_stat
     with torch.no_grad():  # cut the trajectory input, so only the state path is left
         m.world_model.fuse[0].weight[:, m.hparams.embed_dims:] = 0.0
     b = make_batch()
-    il = m.il_losses(b, _outputs(m, b)["il"], "il")
+    il = _il_losses(m, b)
     g = _grads(m, il["wm"])
     assert g["wm"] and g["backbone"] == state_grad and g["il"] == state_grad
 
@@ -130,8 +134,8 @@ def test_temporal_variant_uses_past_frames(fusion):
     with pytest.raises(ValueError, match="img_past"):
         m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"][:, :1])
     # the world model's T-3 frame is perceived with its own past frames
-    wm = m.wm_loss(b, out, "il")
-    wm2 = m.wm_loss(dict(b, img_prev_past=b["img_prev_past"] + 1.0), out, "il")
+    wm = m.wm_loss(out, m.perceive_prev(b, ["il"])["il"])
+    wm2 = m.wm_loss(out, m.perceive_prev(dict(b, img_prev_past=b["img_prev_past"] + 1.0), ["il"])["il"])
     assert torch.isfinite(wm) and not torch.allclose(wm, wm2)
     parts, _, _ = m.compute_losses(b, 0)
     assert all(torch.isfinite(v) for v in parts.values())
@@ -202,3 +206,193 @@ def test_plan_anchor_bad_value_is_clear_error():
         tiny_module(plan_anchor="median")
     with pytest.raises(ValueError, match="needs n_modes=3"):
         tiny_module(plan_anchor="mean", n_modes=2)
+
+
+# ------------------------------------------------------------------ frame T-3 supervision (issue 13.2)
+@pytest.mark.parametrize(
+    "strategy, step, expect",
+    [("decoupled", 0, {"imi_prev", "bc_prev"}), ("pure_il", 0, {"imi_prev"}), ("pure_rl", 0, {"bc_prev"}),
+     ("loss_merging", 0, {"imi_prev", "bc_prev"}), ("interval", 0, {"imi_prev"}), ("interval", 1, {"bc_prev"}),
+     ("two_stage", 0, {"imi_prev"}), ("two_stage", 1, {"bc_prev"})],
+)
+def test_prev_frame_losses_follow_the_roles_of_each_strategy(strategy, step, expect):
+    kw = dict(strategy=strategy, rl_start_step=int(strategy == "two_stage"), deploy_actor="rl" if strategy == "pure_rl" else "il")
+    m = tiny_module(**kw)
+    parts, _, _ = m.compute_losses(make_batch(), step)
+    assert {k for k in parts if k.endswith("_prev")} == expect
+    off = tiny_module(**kw, prev_frame_loss=False)
+    assert not any(k.endswith("_prev") for k in off.compute_losses(make_batch(), step)[0])
+
+
+def test_prev_frame_loss_values_masks_and_one_encoding_of_frame_t3():
+    from coirl.rl import losses as L
+
+    m = tiny_module(beta=0.5, rl_weight=2.0).eval()  # eval: no dropout, so the forwards repeat exactly
+    b = make_batch()
+    b["ego_fut_masks_prev"][0, 3:] = 0.0
+    calls = []
+    m.encoder.register_forward_hook(lambda *a: calls.append(1))
+    torch.manual_seed(0)
+    parts, _, _ = m.compute_losses(b, 0)
+    assert len(calls) == 2  # frame T once, frame T-3 once, for both actors
+    prev = m.perceive_prev(b, ["il", "rl"])
+    want_imi = L.imitation_l1(prev["il"]["mu"], b["ego_fut_trajs_prev"], b["ego_fut_masks_prev"])
+    want_bc = 2.0 * 0.5 * L.bc_nll(prev["rl"]["mu"], prev["rl"]["sigma"], b["ego_fut_trajs_prev"], b["ego_fut_masks_prev"])
+    torch.testing.assert_close(parts["imi_prev"], want_imi)
+    torch.testing.assert_close(parts["bc_prev"], want_bc)
+    # T-3's own expert and masks are the targets: no valid step, no loss
+    parts0, _, _ = m.compute_losses(dict(b, ego_fut_masks_prev=torch.zeros_like(b["ego_fut_masks_prev"])), 0)
+    assert parts0["imi_prev"].item() == 0.0 and parts0["bc_prev"].item() == 0.0
+
+
+def test_prev_frame_losses_reach_their_actor_only():
+    m = tiny_module()
+    parts, _, _ = m.compute_losses(make_batch(), 0)
+    g = _grads(m, parts["imi_prev"])
+    assert g == {"backbone": True, "il": True, "rl": False, "critic": False, "wm": False, "ref": False}
+    parts, _, _ = m.compute_losses(make_batch(), 0)
+    g = _grads(m, parts["bc_prev"])
+    assert g == {"backbone": True, "il": False, "rl": True, "critic": False, "wm": False, "ref": False}
+
+
+def test_training_step_logs_the_prev_frame_losses():
+    from types import SimpleNamespace
+
+    m = tiny_module()
+    logged: dict = {}
+    m.log = lambda k, v, **kw: logged.__setitem__(k, v)  # noqa: E731
+    opt = SimpleNamespace(zero_grad=lambda **kw: None, step=lambda: None, optimizer=None, param_groups=[{"lr": 0.1}])
+    m.optimizers = lambda: opt  # noqa: E731
+    m.lr_schedulers = lambda: None  # noqa: E731
+    m.manual_backward = lambda loss: loss.backward()  # noqa: E731
+    m.clip_gradients = lambda *a, **kw: None  # noqa: E731
+    m._trainer = SimpleNamespace(strategy=SimpleNamespace(reduce_boolean_decision=lambda x, all: x), world_size=1,
+                                 global_step=0)
+    out = m.training_step(make_batch(), 0)
+    assert {"train/loss_imi_prev", "train/loss_bc_prev"} <= set(logged)
+    assert set(out["sigma"]) == {"rl"}  # the IL actor of decoupled has no stochastic head
+
+
+# ------------------------------------------------------------------ every built parameter is trained (issue 13.9)
+DEMO_LIKE = dict(il_mask="inverse", rl_mask="inverse", wm_state_grad=False, rl_init_from_il=True, num_past_frames=1)
+
+
+def _no_grad_params(m: CoIRLModule) -> list[str]:
+    return [n for n, p in m.named_parameters() if p.requires_grad and p.grad is None]
+
+
+@pytest.mark.parametrize("kw", [dict(DEMO_LIKE), dict(strategy="pure_il", il_mask="none"), dict(pg_estimator="release"),
+                                dict(rl_method="pggs"), dict(rl_method="cql"), dict(strategy="loss_merging")],
+                         ids=["demo", "law", "release", "pggs", "cql", "loss_merging"])
+def test_one_backward_reaches_every_built_parameter(kw):
+    m = tiny_module(**kw)
+    b = make_batch(past=kw.get("num_past_frames", 0))
+    parts, _, _ = m.compute_losses(b, 0)
+    sum(parts.values()).backward()
+    assert _no_grad_params(m) == []
+    assert m.touch_idle_parameters(sum(parts.values()))[1] == []
+
+
+def test_law_builds_neither_sigma_head_nor_waypoint_attention_nor_critic():
+    m = tiny_module(strategy="pure_il", il_mask="none")
+    names = [n for n, _ in m.named_parameters()]
+    assert not any("stochastic_head" in n or "waypoint_attn" in n for n in names)
+    assert m.critic is None and m.reference_critic is None
+    d = tiny_module()  # decoupled: the sigma head only on the RL actor
+    assert d.actors["il"].stochastic_head is None and d.actors["rl"].stochastic_head is not None
+    assert tiny_module(strategy="loss_merging").actors["il"].stochastic  # the one actor is also the RL actor
+    assert tiny_module(rl_method="pggs").critic is None  # w/o wm reads no critic
+
+
+def test_pggs_without_critic_keeps_the_ema_callback_harmless():
+    from coirl.callbacks import EMACritic
+
+    cb = EMACritic()
+    cb.setup(None, tiny_module(rl_method="pggs"), "fit")
+    cb.on_train_batch_end(None, tiny_module(rl_method="pggs"), None, None, 0)
+    assert cb.updates == 0
+    with pytest.raises(ValueError, match="EMACritic needs"):
+        cb.setup(None, tiny_module(strategy="pure_il"), "fit")
+
+
+@pytest.mark.parametrize("strategy, step", [("interval", 0), ("interval", 1), ("two_stage", 0)])
+def test_idle_parameters_are_touched_then_left_without_gradient(strategy, step):
+    m = tiny_module(strategy=strategy, rl_start_step=1)
+    parts, _, _ = m.compute_losses(make_batch(), step)
+    total = sum(parts.values())
+    total.backward(retain_graph=True)
+    untouched = _no_grad_params(m)
+    assert untouched  # these steps train a subset
+    m.zero_grad(set_to_none=True)
+    touched, idle = m.touch_idle_parameters(total, kind=tuple(sorted(parts)))
+    assert touched.item() == total.item()
+    touched.backward()
+    assert _no_grad_params(m) == []  # plain DDP sees every parameter ...
+    names = {id(p): n for n, p in m.named_parameters()}
+    assert sorted(names[id(p)] for p in idle) == sorted(untouched)
+    assert all(torch.equal(p.grad, torch.zeros_like(p)) for p in idle)  # ... with exactly zero gradient
+    assert m.touch_idle_parameters(total, kind=tuple(sorted(parts)))[1] is idle  # the walk is cached per kind
+
+
+def test_rl_init_from_il_copies_the_shared_tensors_when_the_actors_differ():
+    m = tiny_module(rl_init_from_il=True, il_mask="none", rl_mask="inverse")
+    il, rl = m.actors["il"].state_dict(), m.actors["rl"].state_dict()
+    assert set(rl) - set(il) == {k for k in rl if k.startswith(("stochastic_head.", "waypoint_attn."))} != set()
+    assert all(torch.equal(il[k], rl[k]) for k in il)
+
+
+# ------------------------------------------------------------------ the release's policy gradient (issue 13.8)
+@pytest.mark.parametrize("sampling", ["step_aware", "naive"])
+def test_release_estimator_gives_the_rl_actor_no_actor_gradient(sampling):
+    b = make_batch()
+    # the expert near the initial plan, so the returns of a group spread (z-scores of nearly
+    # equal returns are rounding noise over the std, and do not sum to zero to float precision)
+    with torch.no_grad():
+        b["ego_fut_trajs"] = _outputs(tiny_module(), b)["rl"]["mu"] + 0.3
+    grads = {}
+    for est in ("score_function", "release"):
+        m = tiny_module(pg_estimator=est, sampling=sampling)
+        torch.manual_seed(1)
+        losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+        m.zero_grad(set_to_none=True)
+        losses["act"].backward()
+        rl = m.actors["rl"]
+        grads[est] = {k: max(p.grad.abs().max().item() for p in getattr(rl, k).parameters())
+                      for k in ("planning_head", "stochastic_head")}
+    assert min(grads["score_function"].values()) > 0.1
+    assert grads["release"]["planning_head"] == 0.0  # (a - mu) cancels mu exactly
+    # sigma: float32 rounding of the z-scores' zero sum is left (measured 5e-6; float64: test_rl.py)
+    assert grads["release"]["stochastic_head"] < 1e-4 * grads["score_function"]["stochastic_head"]
+
+
+def test_pg_estimator_bad_combinations_are_clear_errors():
+    with pytest.raises(ValueError, match="model.pg_estimator='exact'"):
+        tiny_module(pg_estimator="exact")
+    with pytest.raises(ValueError, match="rl_method='ppo_lite'"):
+        tiny_module(pg_estimator="release", rl_method="ppo_lite")
+    with pytest.raises(ValueError, match="group_size must be >= 2"):
+        tiny_module(pg_estimator="release", group_size=1)
+    tiny_module(pg_estimator="release", rl_method="cql")  # CQL's actor term takes the release's log-probabilities
+
+
+# ------------------------------------------------------------------ epochs (issue 13.3)
+def test_law_and_its_ablations_train_24_epochs_like_coirl():
+    from pathlib import Path
+
+    import yaml
+
+    from coirl.cli import config_bases
+    from tests.conftest import REPO
+
+    def max_epochs(cfg: str) -> int | None:
+        value = None
+        for path in config_bases(str(REPO / cfg)):
+            value = (yaml.safe_load(open(path)) or {}).get("trainer", {}).get("max_epochs", value)
+        return value
+
+    law = (REPO / "configs" / "law.yaml").resolve()
+    law_based = [str(p.relative_to(REPO)) for p in (REPO / "configs").rglob("*.yaml")
+                 if law in [Path(c).resolve() for c in config_bases(str(p))]]
+    assert len(law_based) >= 4
+    assert {cfg: max_epochs(cfg) for cfg in law_based} == {cfg: 24 for cfg in law_based}
+    assert max_epochs("configs/coirl.yaml") == 24
