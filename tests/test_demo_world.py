@@ -17,5 +17,5 @@ def test_demo_preset_command_shares(tmp_path):
     cache = load_cache(prepare(root, "v1.0-synth", tmp_path / "cache", progress=False, check_images=False))
     cmd = np.asarray(cache.arrays["cmd"])
     shares = {c: float((cmd == c).mean()) for c in (CMD_RIGHT, CMD_LEFT, CMD_STRAIGHT)}
-    assert len(cmd) == 32 * 40
+    assert len(cmd) == 56 * 28
     assert min(shares.values()) >= 0.15, shares

@@ -187,9 +187,8 @@ def _lidar_poses(nusc, scene):
 def test_commands_demo_plan_and_world(nusc):
     plans = plan_scenes("demo", seed=0)
     routes = [p.route for p in plans]
-    assert len(plans) == PRESETS["demo"]["scenes"] == 32
-    for r in ("left", "right", "straight"):
-        assert routes.count(r) >= 10
+    assert len(plans) == PRESETS["demo"]["scenes"] == 56
+    assert routes.count("left") >= 20 and routes.count("right") >= 20 and routes.count("straight") >= 10
     for p in plans:  # the exit curve reinforces the junction maneuver
         if p.route in ("left", "right"):
             assert np.sign(p.curve_out) == (1 if p.route == "left" else -1) and abs(p.curve_out) >= 0.9
@@ -287,3 +286,36 @@ def test_deterministic_and_refuses_overwrite(tmp_path):
     c = synthesize(tmp_path / "a", **dict(kw, seed=6), overwrite=True)
     assert (c / VERSION / "sample_annotation.json").read_bytes() != (b / VERSION / "sample_annotation.json").read_bytes()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 5])
+def test_demo_mix_is_planned_not_drawn(seed):
+    """Routes, road classes, curve signs and curve presence are the same for every seed; only
+    magnitudes move with the seed (world v2)."""
+    ref, plans = plan_scenes("demo", seed=0), plan_scenes("demo", seed=seed)
+    key = lambda p: (p.location, p.route, p.road_class, np.sign(p.curve_in), np.sign(p.curve_out))  # noqa: E731
+    assert [key(p) for p in plans] == [key(p) for p in ref]
+    for loc in LOCATIONS:  # every road class of a city appears
+        classes = {p.road_class for p in plans if p.location == loc}
+        assert classes == set(range(len(CITIES[loc].speed_limits))), loc
+
+
+@pytest.mark.parametrize("location", LOCATIONS)
+def test_road_class_sets_lanes_markings_and_limit(location):
+    """The slowest class is one lane a way with a dashed centre line; the approach arm's limit
+    is exactly the class's limit; the ego starts at 92-100 % of it (world v2)."""
+    from coirl.datamodules.synth.generate import simulate_scene
+    from coirl.datamodules.synth.world import centre_style
+
+    st = CITIES[location]
+    for k, limit in enumerate(st.speed_limits):
+        world = build_world(np.random.default_rng(k), st, "left", (2000.0, 2000.0), 0.3, 120.0, 150.0, road_class=k)
+        assert world.arms["S"].n_out == st.lanes_per_dir[k]
+        assert world.arms["S"].speed_limit == limit
+        assert world.centre == centre_style(st, k)
+        assert all(limit * 0.9 <= a.speed_limit <= limit for a in world.arms.values())
+    assert centre_style(st, 0) == "dashed"
+    plan = next(p for p in plan_scenes("demo", seed=3) if p.location == location)
+    _, ego_tr, *_ = simulate_scene(plan)
+    limit = st.speed_limits[plan.road_class]
+    assert 0.92 * limit - 1e-6 <= ego_tr.v[0] <= limit + 1e-6

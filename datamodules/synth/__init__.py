@@ -4,7 +4,7 @@
 ``NuScenesMap(out, location)`` load; :class:`NuScenesWriter` writes hand-built worlds.
 """
 
-from coirl.datamodules.synth.generate import PRESETS, plan_scenes, synthesize
+from coirl.datamodules.synth.generate import PRESETS, WORLD_VERSION, plan_scenes, synthesize, world_version_of
 from coirl.datamodules.synth.writer import MapBuilder, NuScenesWriter, write_map_expansion
 
-__all__ = ["PRESETS", "MapBuilder", "NuScenesWriter", "plan_scenes", "synthesize", "write_map_expansion"]
+__all__ = ["PRESETS", "WORLD_VERSION", "world_version_of", "MapBuilder", "NuScenesWriter", "plan_scenes", "synthesize", "write_map_expansion"]

@@ -100,11 +100,13 @@ class BevRaster:
             self._line(xy, st.marking, 0.15)
         for xy in world.lane_dividers:
             self._line(xy, st.marking, 0.15, dash=(3.0, 6.0))
-        for xy in world.road_dividers:
-            if st.double_centre:
+        for xy in world.road_dividers:  # the look of the road's class (world.centre_style)
+            if world.centre == "double":
                 nrm = _normals(xy)
                 self._line(xy + 0.18 * nrm, st.centre_line, 0.12)
                 self._line(xy - 0.18 * nrm, st.centre_line, 0.12)
+            elif world.centre == "dashed":
+                self._line(xy, st.centre_line, 0.15, dash=(3.0, 3.0))
             else:
                 self._line(xy, st.centre_line, 0.15)
         for p in world.stop_lines:

@@ -15,6 +15,7 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -36,15 +37,25 @@ from coirl.datamodules.synth.writer import (
     CAMERA_CHANNELS, LIDAR_CHANNEL, LOCATIONS, TABLES, MapBuilder, NuScenesWriter, replace_dir,
     write_map_expansion)
 
+# Bumped whenever the generator's output changes for the same preset and seed; written to
+# synth_meta.json, and a dataroot holding an older world is re-synthesised by the DataModule.
+# v2: the road class sets lanes, markings and speed limit, the ego starts at its road's limit,
+# the route / curve / class mix is planned per preset.
+WORLD_VERSION = 2
 ROUTES = ("left", "right", "straight")
+# The planned route cycle: turns twice as often as straight routes (straight routes still hold
+# S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
+ROUTE_CYCLE = ("right", "left", "straight", "right", "left")
 STEPS_PER_KEYFRAME = 5  # 10 Hz simulation, 2 Hz keyframes
 EVENTS = ("ped_step_out", "cut_in", "hard_brake", "stalled")
 ANNOTATION_RANGE = 60.0  # m around the ego
 
 PRESETS: dict[str, dict] = {
-    "demo": {"scenes": 32, "keyframes": 40, "image_size": (400, 224), "val_fraction": 0.25,
+    # more, shorter scenes (13.5 s each): more roads, classes and junction approaches per
+    # keyframe, and a validation split of 14 scenes (v1: 32 scenes x 40 keyframes, 8 val scenes)
+    "demo": {"scenes": 56, "keyframes": 28, "image_size": (400, 224), "val_fraction": 0.25,
              "event_rates": {"ped_step_out": 0.12, "cut_in": 0.12, "hard_brake": 0.12, "stalled": 0.08}},
-    "bench": {"scenes": 160, "keyframes": 40, "image_size": (400, 224), "val_fraction": 0.25,
+    "bench": {"scenes": 280, "keyframes": 28, "image_size": (400, 224), "val_fraction": 0.25,
               "event_rates": {"ped_step_out": 0.12, "cut_in": 0.12, "hard_brake": 0.12, "stalled": 0.08}},
 }
 
@@ -65,6 +76,7 @@ class ScenePlan:
     image_size: tuple[int, int]
     slot: int  # index among the location's scenes (map placement)
     timestamp0: int = 0
+    road_class: int = 0  # index into the city's speed_limits (sets lanes, markings and limit)
     extra: dict = field(default_factory=dict)
 
 
@@ -91,21 +103,30 @@ def plan_scenes(preset: str = "demo", seed: int = 0, scenes: int | None = None,
         raise ValueError(f"event_rates: unknown events {sorted(unknown)}; known {EVENTS}")
     rng = np.random.default_rng([seed, 7919])
     plans = []
+    # The mix is planned, not drawn scene by scene, so every seed gets the same shares: routes
+    # and road classes round-robin per location, curve signs and curve presence in fixed
+    # patterns per route (the seed only moves the magnitudes, the events and the agents).
+    per_route: dict[str, int] = {r: 0 for r in ROUTES}
     for i in range(n):
         loc = LOCATIONS[i % len(LOCATIONS)]
         slot = i // len(LOCATIONS)
-        route = ROUTES[(slot + i % len(LOCATIONS)) % 3]
+        route = ROUTE_CYCLE[(slot + i % len(LOCATIONS)) % len(ROUTE_CYCLE)]
+        j = per_route[route]
+        per_route[route] += 1
         sign = {"left": 1.0, "right": -1.0, "straight": 0.0}[route]
         if route == "straight":  # S-curves: both turn commands, straight through the junction
-            cin = float(rng.choice([-1, 1]) * rng.uniform(0.7, 1.1))
-            cout = -np.sign(cin) * float(rng.uniform(0.7, 1.1)) if rng.random() < 0.7 else 0.0
+            first = 1.0 if j % 2 == 0 else -1.0
+            cin = first * float(rng.uniform(0.7, 1.1))
+            cout = -first * float(rng.uniform(0.7, 1.1)) if j % 10 < 7 else 0.0
         else:
-            cin = sign * float(rng.uniform(0.6, 1.0)) if rng.random() < 0.75 else 0.0
+            cin = sign * float(rng.uniform(0.6, 1.0)) if j % 4 != 3 else 0.0
             cout = sign * float(rng.uniform(0.9, 1.4))
+        n_classes = len(CITIES[loc].speed_limits)
+        road_class = (slot + j) % n_classes
         events = [e for e in EVENTS if rng.random() < rates.get(e, 0.0)]
         plans.append(ScenePlan(i, f"scene-{i + 1:04d}", loc, route, cin, cout, events,
                                int(rng.integers(2 ** 31)), kf, size, slot,
-                               timestamp0=1_533_000_000_000_000 + i * 100_000_000))
+                               timestamp0=1_533_000_000_000_000 + i * 100_000_000, road_class=road_class))
     return plans
 
 
@@ -390,8 +411,12 @@ def simulate_scene(plan: ScenePlan, attempt: int = 0):
     rng = np.random.default_rng([plan.seed, attempt])
     style = CITIES[plan.location]
     n_steps = (plan.keyframes - 1) * STEPS_PER_KEYFRAME + 1
-    limit = float(rng.choice(style.speed_limits))
-    v0 = limit * float(rng.uniform(0.7, 0.95))
+    # The road's class sets its speed limit, its lane count and its markings (world.centre_style),
+    # and the ego enters at 92-100 % of that limit: the speed follows the road, as the camera
+    # sees it (world v2; v1 drew the start speed from a second, independent limit).
+    road_class = plan.road_class
+    limit = float(style.speed_limits[road_class])
+    v0 = limit * float(rng.uniform(0.92, 1.0))
     pre_dist = v0 * float(rng.uniform(3.0, 5.5)) + 10.0
     slot = plan.slot
     origin = (2000.0 + 1000.0 * (slot % 5), 2000.0 + 1000.0 * (slot // 5))
@@ -399,7 +424,8 @@ def simulate_scene(plan: ScenePlan, attempt: int = 0):
     force = ("S",) if ("ped_step_out" in plan.events or "cut_in" in plan.events) else ()
     for _ in range(10):
         world = build_world(rng, style, plan.route, origin, rot, pre_dist + 60.0,
-                            max(320.0, limit * plan.keyframes * 0.5 + 60.0), plan.curve_in, plan.curve_out, force)
+                            max(320.0, limit * plan.keyframes * 0.5 + 60.0), plan.curve_in, plan.curve_out, force,
+                            road_class=road_class)
         if world_ok(world):
             break
     else:
@@ -590,7 +616,8 @@ def _complete(version_dir: FsPath) -> bool:
 def synthesize(out: str | FsPath, preset: str = "demo", seed: int = 0, scenes: int | None = None,
                image_size: tuple[int, int] | None = None, version: str = "v1.0-synth",
                workers: int | None = None, keyframes: int | None = None, overwrite: bool = False,
-               event_rates: dict | None = None, val_fraction: float | None = None) -> FsPath:
+               event_rates: dict | None = None, val_fraction: float | None = None,
+               progress: bool = True) -> FsPath:
     """Generate a synthetic nuScenes-format dataset into ``out`` (the dataroot); returns ``out``.
 
     Writes ``out/<version>/`` (13 tables + splits.json), ``out/maps/expansion/<location>.json``,
@@ -602,6 +629,7 @@ def synthesize(out: str | FsPath, preset: str = "demo", seed: int = 0, scenes: i
         image_size: (width, height) of the camera JPEGs.
         keyframes: keyframes per scene (2 Hz); preset default 40 = 20 s.
         overwrite: replace an existing complete ``out/<version>``.
+        progress: print a line to stderr about every 10 % of the scenes.
     """
     t_start = time.time()
     out = FsPath(out)
@@ -616,12 +644,13 @@ def synthesize(out: str | FsPath, preset: str = "demo", seed: int = 0, scenes: i
         jobs = [(p, str(tmp)) for p in plans]
         if nw > 1 and len(plans) > 1:
             with mp.get_context("fork").Pool(min(nw, len(plans))) as pool:
-                results = list(pool.imap(_worker, jobs))
+                results = _with_progress(pool.imap(_worker, jobs), len(jobs), out, progress, t_start)
         else:
-            results = [_worker(j) for j in jobs]
+            results = _with_progress(map(_worker, jobs), len(jobs), out, progress, t_start)
         meta = _write_tables(tmp, version, seed, plans, results, vf)
         meta["seconds"] = round(time.time() - t_start, 2)
         meta["preset"] = preset
+        meta["world_version"] = WORLD_VERSION
         with open(tmp / "synth_meta.json", "w") as fh:
             json.dump(meta, fh, indent=1)
         replace_dir(tmp, out)
@@ -629,6 +658,27 @@ def synthesize(out: str | FsPath, preset: str = "demo", seed: int = 0, scenes: i
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _with_progress(results, total: int, out: FsPath, progress: bool, t_start: float) -> list:
+    """Collect ``results`` (an iterator of scene records), printing ``synth: k/total scenes`` lines."""
+    done: list = []
+    step = max(1, total // 10)
+    for r in results:
+        done.append(r)
+        if progress and (len(done) % step == 0 or len(done) == total):
+            print(f"synth: {out}: {len(done)}/{total} scenes ({time.time() - t_start:.0f} s)", file=sys.stderr, flush=True)
+    return done
+
+
+def world_version_of(dataroot: str | FsPath) -> int | None:
+    """The ``world_version`` in ``<dataroot>/synth_meta.json`` (1 for worlds written before it
+    was recorded), or None when the dataroot holds no synthetic world."""
+    meta = FsPath(dataroot) / "synth_meta.json"
+    if not meta.is_file():
+        return None
+    with open(meta) as fh:
+        return int(json.load(fh).get("world_version", 1))
 
 
 def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan], results: list[dict],
@@ -699,5 +749,5 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
             "redraws": int(sum(r["attempts"] - 1 for r in results))}
 
 
-__all__ = ["PRESETS", "ScenePlan", "plan_scenes", "simulate_scene", "generate_scene", "keyframe_commands",
+__all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "plan_scenes", "simulate_scene", "generate_scene", "keyframe_commands",
            "synthesize"]

@@ -34,10 +34,10 @@ class CityStyle:
     location: str
     lht: bool  # left-hand traffic
     lane_width: float
-    lanes_per_dir: tuple[int, ...]
+    lanes_per_dir: tuple[int, ...]  # per road class, aligned with speed_limits
     corner_radius: tuple[float, float]
     walk_width: float
-    speed_limits: tuple[float, ...]  # m/s
+    speed_limits: tuple[float, ...]  # m/s, one per road class, slowest first
     parking_prob: float
     p_four_way: float
     curve_radius: tuple[float, float]
@@ -58,7 +58,7 @@ CITIES: dict[str, CityStyle] = {
         (92, 92, 96), (225, 225, 225), (230, 230, 230), (170, 178, 182), (70, 125, 80),
         (215, 170, 120), (235, 220, 205), (235, 235, 235), False),
     "singapore-hollandvillage": CityStyle(
-        "singapore-hollandvillage", True, 3.0, (1,), (6.0, 8.0), 3.5, (8.3, 11.1), 0.7, 0.4, (35.0, 70.0),
+        "singapore-hollandvillage", True, 3.0, (1, 2), (6.0, 8.0), 3.5, (8.3, 11.1), 0.7, 0.4, (35.0, 70.0),
         (84, 86, 92), (220, 220, 220), (225, 225, 225), (150, 165, 180), (60, 115, 70),
         (210, 165, 110), (230, 215, 200), (230, 230, 230), False),
     "singapore-queenstown": CityStyle(
@@ -66,12 +66,24 @@ CITIES: dict[str, CityStyle] = {
         (98, 98, 100), (230, 230, 230), (235, 235, 235), (175, 175, 175), (75, 130, 95),
         (220, 175, 125), (240, 225, 210), (240, 240, 240), False),
     "boston-seaport": CityStyle(
-        "boston-seaport", False, 3.6, (1, 2), (9.0, 12.0), 4.0, (11.2, 13.4, 15.6), 0.45, 0.55, (60.0, 120.0),
+        "boston-seaport", False, 3.6, (1, 2, 2), (9.0, 12.0), 4.0, (11.2, 13.4, 15.6), 0.45, 0.55, (60.0, 120.0),
         (58, 60, 64), (205, 205, 210), (40, 190, 225), (135, 140, 150), (95, 105, 110),
         (190, 180, 170), (215, 215, 215), (215, 215, 215), True),
 }
 SINGAPORE = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
 BOSTON = ("boston-seaport",)
+
+
+def centre_style(style: CityStyle, road_class: int) -> str:
+    """How the centre line of a road of class ``road_class`` looks: the slowest class (residential)
+    is ``dashed``, the fastest class of a city with double centre lines ``double``, else ``solid``.
+    With the lane count (:attr:`CityStyle.lanes_per_dir`) this makes a road's class, and so its
+    speed limit, visible in the cameras, as on real roads."""
+    if road_class == 0:
+        return "dashed"
+    if style.double_centre and road_class == len(style.speed_limits) - 1:
+        return "double"
+    return "solid"
 
 
 def city_of(location: str) -> str:
@@ -223,6 +235,8 @@ class World:
     ego_lane: int
     rot: float
     origin: np.ndarray
+    road_class: int = 0  # index into style.speed_limits / lanes_per_dir
+    centre: str = "solid"  # centre-line look, see centre_style
 
     def to_global(self, xy) -> np.ndarray:
         c, s = math.cos(self.rot), math.sin(self.rot)
@@ -271,8 +285,12 @@ def _connector(p0, h0, p1, h1) -> Path:
 
 def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, rot: float,
                 pre_len: float, post_len: float, curve_in: float = 0.0, curve_out: float = 0.0,
-                force_parking: tuple[str, ...] = ()) -> World:
+                force_parking: tuple[str, ...] = (), road_class: int | None = None) -> World:
     """Build a scene's network (``force_parking``: arms that get kerb parking).
+
+    The road class (drawn when ``road_class`` is None) sets the lane count, the centre-line look
+    and the speed limit together: the approach arm S gets exactly the class's limit, the other
+    arms 90-100 % of it.
 
     Args:
         route: the ego maneuver, ``left`` / ``right`` / ``straight``.
@@ -283,7 +301,13 @@ def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, 
     if route not in MANEUVER_EXIT:
         raise ValueError(f"route: {route!r} is not one of {sorted(MANEUVER_EXIT)}")
     w = style.lane_width
-    n_lanes = int(rng.choice(style.lanes_per_dir))
+    if len(style.lanes_per_dir) != len(style.speed_limits):
+        raise ValueError(f"{style.location}: lanes_per_dir and speed_limits must align (one per road class)")
+    if road_class is None:
+        road_class = int(rng.integers(len(style.speed_limits)))
+    if not 0 <= road_class < len(style.speed_limits):
+        raise ValueError(f"road_class: {road_class} is not in [0, {len(style.speed_limits)})")
+    n_lanes = int(style.lanes_per_dir[road_class])
     W = 2 * n_lanes * w
     rc = float(rng.uniform(*style.corner_radius))
     h = W / 2 + rc
@@ -295,7 +319,7 @@ def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, 
         arms_present |= set(others)
     else:
         arms_present.add(others[int(rng.integers(len(others)))])
-    limit = float(rng.choice(style.speed_limits))
+    limit = float(style.speed_limits[road_class])
     arms: dict[str, Arm] = {}
     for name in ("S", "E", "N", "W"):
         if name not in arms_present:
@@ -312,7 +336,7 @@ def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, 
             length, ang = float(rng.uniform(70, 110)), 0.0
         if abs(ang) > 1e-3:
             R = float(rng.uniform(*style.curve_radius))
-            a = float(rng.uniform(20, 30))
+            a = float(rng.uniform(8.0, 16.0))  # v2: curves start nearer the junction (longer turns)
             arc = R * abs(ang)
             pieces = [("S", a), ("A", R, ang), ("S", max(length - a - arc, 10.0))]
         else:
@@ -321,7 +345,8 @@ def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, 
         parking = None
         if rng.random() < style.parking_prob or name in force_parking:
             parking = (15.0, min(15.0 + float(rng.uniform(40, 90)), length - 10.0))
-        arms[name] = Arm(name, Path(xy), pieces, n_lanes, n_lanes, limit * float(rng.uniform(0.9, 1.0)), parking)
+        arm_limit = limit if name == "S" else limit * float(rng.uniform(0.9, 1.0))
+        arms[name] = Arm(name, Path(xy), pieces, n_lanes, n_lanes, arm_limit, parking)
 
     def lane_off(k: int) -> float:
         side = 1.0 if style.lht else -1.0
@@ -398,7 +423,7 @@ def build_world(rng: np.random.Generator, style: CityStyle, route: str, origin, 
     world = World(style, route, h, W, arms, G(drivable), G(plaza), {k: G(v) for k, v in arm_polys.items()},
                   G(walk), [G(p) for p in crossings], [G(p) for p in stop_lines], [G(p) for p in parking_polys],
                   [Gxy(x) for x in road_div], [Gxy(x) for x in lane_div], [Gxy(x) for x in edges],
-                  connectors, 0, rot, origin)
+                  connectors, 0, rot, origin, road_class, centre_style(style, road_class))
     return world
 
 
