@@ -218,6 +218,12 @@ def _data_cli(argv: list[str]) -> None:
     lt.add_argument("--kind", required=True, choices=["l2", "collision"])
     lt.add_argument("--out", required=True)
     lt.add_argument("--actor", default="il")
+    c = sub.add_parser("ceilings", help="predictability ceilings of a world: simple predictors' val L2")
+    c.add_argument("--dataroot", required=True)
+    c.add_argument("--version", default="v1.0-synth")
+    c.add_argument("--train-split", default="train")
+    c.add_argument("--val-split", default="val")
+    c.add_argument("--holdout-scenes", type=int, default=0, help="as --data.holdout_scenes of the run compared")
     args = parser.parse_args(argv)
     if args.cmd == "synth":
         from coirl.datamodules.synth import synthesize
@@ -237,6 +243,13 @@ def _data_cli(argv: list[str]) -> None:
 
         out = prepare(args.dataroot, args.version, args.out, num_workers=args.workers)
         print(f"cache written to {out}")
+    elif args.cmd == "ceilings":
+        from coirl.ceilings import ceilings, format_ceilings
+        from coirl.datamodules import NuScenesDataModule
+
+        dm = NuScenesDataModule(dataroot=args.dataroot, version=args.version, train_split=args.train_split,
+                                val_split=args.val_split, holdout_scenes=args.holdout_scenes, image_cache=False)
+        print(format_ceilings(ceilings(dm._load().arrays, dm.indices("train"), dm.indices("val"))))
     else:
         from coirl.datamodules import build_longtail
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -484,10 +485,17 @@ class NuScenesDataModule(L.LightningDataModule):
     def prepare_data(self) -> None:
         """Synthesize if asked and needed, build the cache and the image-cache file (rank 0)."""
         hp = self.hparams
-        if not (self.dataroot / self.version).is_dir() and hp.synthesize:
-            from .synth import synthesize
+        if hp.synthesize:
+            from .synth import WORLD_VERSION, synthesize, world_version_of
 
-            synthesize(str(self.dataroot), preset=hp.synth_preset, seed=hp.synth_seed, version=self.version)
+            have = world_version_of(self.dataroot)
+            stale = (self.dataroot / self.version).is_dir() and have is not None and have != WORLD_VERSION
+            if stale:
+                print(f"coirl: {self.dataroot} holds a synthetic world of version {have}; the generator is at "
+                      f"version {WORLD_VERSION}: re-synthesising it", file=sys.stderr, flush=True)
+            if stale or not (self.dataroot / self.version).is_dir():
+                synthesize(str(self.dataroot), preset=hp.synth_preset, seed=hp.synth_seed, version=self.version,
+                           overwrite=stale)
         path = prepare(self.dataroot, self.version, self.cache_dir, num_workers=hp.prepare_workers)
         store = self._image_store(path)
         if store is not None:
