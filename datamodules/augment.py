@@ -43,10 +43,6 @@ from torchvision.transforms.v2 import functional as TF
 
 N_SWITCHES = 7
 _FLT_EPSILON = float(torch.finfo(torch.float32).eps)
-# OpenCV's HSV -> BGR table, read as (r, g, b) indices into (v, p, q, t) per hue sector
-_SECTOR_R = (0, 2, 1, 1, 3, 0)
-_SECTOR_G = (3, 0, 0, 2, 1, 1)
-_SECTOR_B = (1, 1, 3, 0, 0, 2)
 
 
 def _uniform(low: float, high: float, n: int, generator: torch.Generator | None) -> Tensor:
@@ -60,8 +56,8 @@ def rgb_to_hsv(x: Tensor) -> Tensor:
     ``x [..., 3, H, W]`` (any scale) -> ``[..., 3, H, W]`` = (hue in degrees [0, 360),
     saturation ``(max - min) / |max|``, value ``max``)."""
     r, g, b = x.unbind(-3)
-    v = torch.maximum(torch.maximum(r, g), b)
-    diff = v - torch.minimum(torch.minimum(r, g), b)
+    v = x.amax(-3)
+    diff = v - x.amin(-3)
     s = diff / (v.abs() + _FLT_EPSILON)
     k = 60.0 / (diff + _FLT_EPSILON)
     h = torch.where(v == r, (g - b) * k, torch.where(v == g, (b - r) * k + 120.0, (r - g) * k + 240.0))
@@ -72,22 +68,18 @@ def rgb_to_hsv(x: Tensor) -> Tensor:
 def hsv_to_rgb(hsv: Tensor) -> Tensor:
     """OpenCV's float HSV -> RGB (inverse of :func:`rgb_to_hsv`), unclipped.
 
-    ``hsv [..., 3, H, W]`` (hue in degrees, any real value: wrapped modulo 360) -> RGB."""
+    ``hsv [..., 3, H, W]`` (hue in degrees, any real value: wrapped modulo 360) -> RGB.
+    OpenCV picks ``v - v*s*c`` per hue sector with ``c`` in {0, 1, f, 1 - f}; the closed
+    form ``c = clamp(min(k, 4 - k), 0, 1)``, ``k = (n + h / 60) mod 6`` (n = 5, 3, 1 for
+    R, G, B) selects the same terms without a table."""
     h, s, v = hsv.unbind(-3)
-    h6 = h * (6.0 / 360.0)
-    h6 = h6 - 6.0 * torch.floor(h6 / 6.0)
-    sector = torch.floor(h6)
-    f = h6 - sector
-    wrap = sector >= 6
-    sector, f = torch.where(wrap, 0.0, sector).long(), torch.where(wrap, 0.0, f)
-    tab = torch.stack([v, v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))])  # [4, ..., H, W]
-
-    def pick(table: tuple[int, ...]) -> Tensor:
-        idx = torch.tensor(table, device=hsv.device)[sector]
-        return tab.gather(0, idx.unsqueeze(0)).squeeze(0)
-
-    rgb = torch.stack([pick(_SECTOR_R), pick(_SECTOR_G), pick(_SECTOR_B)], dim=-3)
-    return torch.where((s == 0).unsqueeze(-3), v.unsqueeze(-3), rgb)
+    h6 = torch.remainder(h * (6.0 / 360.0), 6.0)
+    vs = v * s
+    out = []
+    for n in (5.0, 3.0, 1.0):
+        k = torch.remainder(h6 + n, 6.0)
+        out.append(v - vs * torch.minimum(k, 4.0 - k).clamp_(0.0, 1.0))
+    return torch.stack(out, dim=-3)
 
 
 @dataclass(frozen=True)

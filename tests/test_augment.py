@@ -33,7 +33,8 @@ def release_grid_mask(h: int, w: int, d: int, st_h: int, st_w: int, ratio: float
     return 1 - mask if mode == 1 else mask
 
 
-@pytest.mark.parametrize("h,w,d,st_h,st_w", [(24, 40, 2, 0, 1), (24, 40, 7, 3, 6), (36, 64, 23, 22, 0), (9, 5, 4, 1, 2)])
+@pytest.mark.parametrize("h,w,d,st_h,st_w", [(24, 40, 2, 0, 1), (24, 40, 7, 3, 6), (36, 64, 23, 22, 0), (9, 5, 4, 1, 2),
+                                              (24, 40, 13, 1, 2)])  # no stripe past hh // d (row 27)
 @pytest.mark.parametrize("mode", [0, 1])
 def test_grid_mask_pattern_is_the_releases(h, w, d, st_h, st_w, mode):
     ours = grid_mask_pattern(h, w, d, st_h, st_w, mode=mode)
@@ -86,7 +87,7 @@ def _only(*on: int) -> torch.Tensor:
 
 @pytest.fixture
 def views() -> torch.Tensor:
-    return torch.rand(6, 3, 8, 10, generator=torch.Generator().manual_seed(0)) * 200 + 20  # [V, 3, H, W] 0-255
+    return torch.rand(64, 3, 4, 5, generator=torch.Generator().manual_seed(0)) * 200 + 20  # [V, 3, H, W] 0-255
 
 
 def test_photometric_switches_off_is_identity_and_switches_are_fair(views):
@@ -101,7 +102,7 @@ def test_photometric_brightness_and_contrast_bounds(views):
     delta = pd(views, _only(0), gen) - views
     per_view = delta.flatten(1)
     assert torch.allclose(per_view, per_view[:, :1].expand_as(per_view), atol=1e-3)  # one shift per view
-    assert (per_view.abs() <= 32.0 + 1e-3).all() and per_view[:, 0].unique().numel() == 6
+    assert (per_view.abs() <= 32.0 + 1e-3).all() and per_view[:, 0].unique().numel() == 64
     for switches in (_only(1, 2), _only(5)):  # contrast before (switch 1 on) or after the HSV part
         ratio = (pd(views, switches, gen) / views).flatten(1)
         assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio), atol=1e-4)
@@ -122,7 +123,7 @@ def test_photometric_saturation_hue_and_swap_bounds(views):
     assert (shift.abs() <= 18.0 + 1e-2).all() and shift.abs().max() > 1.0
     torch.testing.assert_close(hue[:, 1:], before[:, 1:], atol=1e-2, rtol=1e-3)
     swapped = pd(views, _only(6), gen)
-    for v in range(6):
+    for v in range(len(views)):
         perm = [int((swapped[v, c:c + 1] - views[v]).abs().flatten(1).amax(1).argmin()) for c in range(3)]
         assert sorted(perm) == [0, 1, 2]
         torch.testing.assert_close(swapped[v], views[v, perm], atol=1e-3, rtol=0)
