@@ -256,10 +256,8 @@ class ImageEncoder(nn.Module):
             self.backbone: nn.Module = _SwinTrunk()
         elif backbone in _RESNET_CHANNELS:
             self.backbone = _ResNetTrunk(backbone, frozen_bn)
-        elif backbone == "small_cnn":
-            self.backbone = _SmallCNN(tuple(small_cnn_channels), frozen_bn)
         else:
-            raise ValueError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
+            self.backbone = _SmallCNN(tuple(small_cnn_channels), frozen_bn)
         if path is not None:
             _load_backbone_weights(self.backbone, path)
         owner, attr = _first_conv_owner(self.backbone)
