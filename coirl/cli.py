@@ -19,6 +19,7 @@ import os
 import re
 import sys
 from pathlib import Path
+from typing import Optional
 
 BASE_RE = re.compile(r"^#\s*base:\s*(\S+)\s*$")
 
@@ -131,6 +132,9 @@ def _lightning_cli(argv: list[str]):
     class CoIRLCLI(LightningCLI):
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
+            parser.add_argument("--num_threads", type=Optional[int], default=None,
+                                help="torch intra-op CPU threads (torch.set_num_threads); null: torch's default, one "
+                                     "per core. 1 avoids OpenMP threads spinning against other processes on shared cores")
 
         def _prepare_subcommand_parser(self, klass, subcommand: str, **kwargs):
             """``coirl test`` prints our results table only: Lightning's metric box (``verbose``)
@@ -149,7 +153,9 @@ def _lightning_cli(argv: list[str]):
             return super()._instantiate_trainer(config, callbacks)
 
         def _set_seed(self) -> None:  # runs first after parsing: check inputs before anything prints
-            _check_inputs(self.config[self.subcommand] if self.subcommand else self.config)
+            cfg = self.config[self.subcommand] if self.subcommand else self.config
+            _check_inputs(cfg)
+            _set_threads(cfg.get("num_threads"))
             super()._set_seed()
 
         def after_fit(self) -> None:
@@ -168,6 +174,22 @@ def _lightning_cli(argv: list[str]):
         )
     finally:
         sys.argv = saved
+
+
+def _set_threads(n: int | None) -> None:
+    """``--num_threads``: torch's intra-op threads for this process (None: leave torch's default).
+
+    Measured on 2 shared cores (benchmarks/step_time.py --sizes demo): with other processes
+    running, the default 2 OpenMP threads spin-wait for each other and a demo step took 6-7x
+    longer than with 1 thread.
+    """
+    if n is None:
+        return
+    if n < 1:
+        raise UserError(f"--num_threads must be >= 1 or null, got {n}")
+    import torch
+
+    torch.set_num_threads(n)
 
 
 def _check_inputs(cfg) -> None:

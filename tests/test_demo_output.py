@@ -7,6 +7,9 @@ import logging
 import re
 import warnings
 
+import pytest
+import torch
+
 from coirl.cli import QUIET_LOG_PREFIXES, QUIET_WARNINGS, _quiet_libraries
 from coirl.cli import run as main
 from coirl.report import COLUMNS
@@ -32,11 +35,14 @@ def test_quiet_filters_drop_only_the_listed_messages():
     assert [log.filter(r) for r in (keep, tip)] == [True, False]
 
 
-def test_fit_then_test_prints_only_our_table(tiny_world, tmp_path, capsys, caplog, recwarn):
+def test_fit_then_test_prints_only_our_table(tiny_world, tmp_path, capsys, caplog, recwarn, monkeypatch):
     caplog.set_level(logging.INFO)
+    set_threads: list[int] = []
+    monkeypatch.setattr(torch, "set_num_threads", set_threads.append)  # record only: later tests keep theirs
     main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=(
-        "--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "true",
+        "--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "true", "--num_threads", "1",
         "--model.test_output", str(tmp_path / "test.json")))])
+    assert set_threads == [1]
     out = capsys.readouterr()
     lines = (out.out + out.err).split("\n")  # not splitlines: a bar's \r on the header line counts as broken
     header = [line for line in lines if "L2_avg" in line and "planner" in line]
@@ -47,3 +53,10 @@ def test_fit_then_test_prints_only_our_table(tiny_world, tmp_path, capsys, caplo
     messages = [r.getMessage() for r in caplog.records]
     assert any(m.startswith("GPU available") for m in messages)  # Lightning's info lines are still shown
     assert not any(m.startswith(QUIET_LOG_PREFIXES) for m in messages)
+
+
+def test_num_threads_below_one_is_a_user_error(tiny_world, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=("--num_threads", "0"))])
+    assert exit_.value.code == 2
+    assert "coirl: error: --num_threads must be >= 1 or null, got 0" in capsys.readouterr().err
