@@ -66,6 +66,7 @@ from torch import Tensor, nn
 from coirl.baselines import constant_velocity, mean_per_command
 from coirl.metrics import PlanningMetrics, planning_errors
 from coirl.model import Actor, Critic, ImageEncoder, LatentWorldModel
+from coirl.model.actor import EGO_STATUS, ego_status_features
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
 from coirl.rl import losses as L
@@ -134,6 +135,7 @@ class CoIRLModule(pl.LightningModule):
         sigma_max: float = 5.0,
         plan_anchor: str = "none",
         prev_frame_loss: bool = True,
+        ego_status: str = "none",
         # integration and RL (paper s.3.3-3.4, Appendix)
         strategy: str = "decoupled",
         rl_start_step: int = 0,
@@ -226,6 +228,7 @@ class CoIRLModule(pl.LightningModule):
             depth_range=depth_range,
         )
         masks = {"il": il_mask, "rl": rl_mask}
+        _check_choice("ego_status", ego_status, tuple(EGO_STATUS))
         self.actors = nn.ModuleDict(
             {
                 n: Actor(
@@ -240,6 +243,7 @@ class CoIRLModule(pl.LightningModule):
                     sigma_max=sigma_max,
                     latent=latent,
                     stochastic=n == self.rl_name,  # a sigma head only where an RL loss reads it
+                    ego_status_dims=EGO_STATUS[ego_status],
                 )
                 for n in names
             }
@@ -300,7 +304,7 @@ class CoIRLModule(pl.LightningModule):
 
     def perceive(
         self, actor: str, img: Tensor | None, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
-        frames: dict | None = None,
+        frames: dict | None = None, ego_his: Tensor | None = None,
     ) -> dict:
         """One actor on one frame: latent tokens and plan.
 
@@ -318,15 +322,26 @@ class CoIRLModule(pl.LightningModule):
             past = [self.actors[actor].encode(frames["past"][:, p], hw, lidar2img, h_w)
                     for p in range(self.hparams.num_past_frames)]
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
-        out = self.actors[actor].plan(tokens, cmd)
+        out = self.actors[actor].plan(tokens, cmd, self.ego_status(ego_his))
         out["tokens"] = tokens
         out["frames"] = frames
         return out
 
+    def ego_status(self, ego_his: Tensor | None) -> Tensor | None:
+        """The actors' ego-status input (``model.ego_status``) from ``ego_his [B, 2, 2]``
+        (``ego_his_trajs``); None with ``ego_status: none`` (the paper, LAW)."""
+        kind = self.hparams.ego_status
+        if kind == "none":
+            return None
+        if ego_his is None:
+            raise ValueError(f"model.ego_status={kind!r} needs the batch's ego_his_trajs")
+        return ego_status_features(ego_his, kind)
+
     def forward(self, batch: dict) -> Tensor:
         """The deployed planner: one actor only. Returns displacements ``[B, n, 2]``."""
         a = self.hparams.deploy_actor
-        return self.perceive(a, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"))["mu"]
+        return self.perceive(a, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"),
+                             ego_his=batch.get("ego_his_trajs"))["mu"]
 
     def copy_il_into_rl(self) -> None:
         """Start the RL actor as the IL actor (``rl_init_from_il``): same starting point, so the
@@ -350,7 +365,8 @@ class CoIRLModule(pl.LightningModule):
         if not names:
             return {}
         frames = self.encode_frames(batch["img_prev"], batch.get("img_prev_past"))
-        return {n: self.perceive(n, None, batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], frames=frames)
+        return {n: self.perceive(n, None, batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], frames=frames,
+                                 ego_his=batch.get("ego_his_trajs_prev"))
                 for n in names}
 
     def il_losses(self, batch: dict, cur: dict, prev: dict) -> dict[str, Tensor]:
@@ -404,7 +420,8 @@ class CoIRLModule(pl.LightningModule):
             feats, hw, h_w = cur["frames"]["feats"], cur["frames"]["hw"], cur["frames"]["img_hw"]
             with torch.no_grad():
                 old = self.behaviour_actor.plan(
-                    self.behaviour_actor.encode(feats.detach(), hw, batch["lidar2img"], h_w), batch["ego_fut_cmd"]
+                    self.behaviour_actor.encode(feats.detach(), hw, batch["lidar2img"], h_w), batch["ego_fut_cmd"],
+                    self.ego_status(batch.get("ego_his_trajs")),
                 )
             s = sample(old["mu"], old["sigma"], hp.group_size)
             logp_old = s["logp"].detach()
@@ -502,7 +519,8 @@ class CoIRLModule(pl.LightningModule):
         il_on, rl_on = self.active_losses(step)
         il_on, rl_on = il_on and self.il_name is not None, rl_on and self.rl_name is not None
         frames = self.encode_frames(batch["img"], batch.get("img_past"))  # once, shared by the actors
-        outs = {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)
+        outs = {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames,
+                                    ego_his=batch.get("ego_his_trajs"))
                 for name in self.actors}
         wm_owner = self.wm_owner(il_on)
         rl_prev = self.rl_name if rl_on and hp.prev_frame_loss else None
@@ -616,7 +634,8 @@ class CoIRLModule(pl.LightningModule):
     def actor_plans(self, batch: dict) -> dict[str, Tensor]:
         """Every actor's mean plan ``[B, n, 2]`` on frame T, the encoder run once."""
         frames = self.encode_frames(batch["img"], batch.get("img_past"))
-        return {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames)["mu"]
+        return {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames,
+                                    ego_his=batch.get("ego_his_trajs"))["mu"]
                 for name in self.actors}
 
     def _eval_step(self, stage: str, batch: dict, batch_idx: int) -> tuple[dict[str, Tensor], dict[str, dict]]:

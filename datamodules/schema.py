@@ -25,6 +25,7 @@ ego_fut_masks          [B, n] float32              1 where the future step exist
 fut_valid_flag         [B] bool                    all n steps exist
 ego_fut_cmd            [B, 3] float32              one-hot [right, left, straight]
 ego_his_trajs          [B, 2, 2] float32           two past per-step displacements, oldest first
+ego_his_trajs_prev     [B, 2, 2] float32           T-3's two past displacements (its ego status)
 ego_fut_trajs_prev     [B, n, 2] float32           expert displacements at T-3
 ego_fut_masks_prev     [B, n] float32              1 where T-3's future step exists (its supervision)
 ego_fut_cmd_prev       [B, 3] float32              command at T-3

@@ -396,3 +396,35 @@ def test_law_and_its_ablations_train_24_epochs_like_coirl():
     assert len(law_based) >= 4
     assert {cfg: max_epochs(cfg) for cfg in law_based} == {cfg: 24 for cfg in law_based}
     assert max_epochs("configs/coirl.yaml") == 24
+
+
+@pytest.mark.parametrize("kind,dims", [("velocity", 2), ("history", 4)])
+def test_ego_status_reaches_the_plan(kind, dims):
+    """model.ego_status feeds ego_his_trajs (and T-3's ego_his_trajs_prev) to every actor; with
+    none (the paper) the plan does not depend on it."""
+    from coirl.model.actor import ego_status_features
+
+    b = make_batch(B=2)
+    his = torch.tensor([[[0.0, 1.0], [0.5, 2.0]]]).expand(2, 2, 2)
+    assert torch.equal(ego_status_features(his, "velocity"), torch.tensor([[1.0, 4.0]] * 2))
+    assert torch.equal(ego_status_features(his, "history"), torch.tensor([[0.0, 2.0, 1.0, 4.0]] * 2))
+    torch.manual_seed(0)
+    m = CoIRLModule(**{**TINY, "ego_status": kind})
+    assert all(a.ego_embed[0].in_features == dims for a in m.actors.values())
+    m.eval()
+    with torch.no_grad():
+        p0 = m.actor_plans(b)
+        b2 = dict(b, ego_his_trajs=b["ego_his_trajs"] * 2.0)
+        p1 = m.actor_plans(b2)
+    assert all(not torch.allclose(p0[n], p1[n]) for n in m.actors)
+    parts, _, _ = m.compute_losses(b, 0)  # the T-3 paths read ego_his_trajs_prev
+    sum(parts.values()).backward()
+    assert all(p.grad is not None for a in m.actors.values() for p in a.ego_embed.parameters())
+    with pytest.raises(ValueError, match="ego_his_trajs"):
+        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"])
+    with pytest.raises(ValueError, match="model.ego_status"):
+        CoIRLModule(**{**TINY, "ego_status": "speed"})
+    torch.manual_seed(0)
+    plain = CoIRLModule(**TINY).eval()
+    with torch.no_grad():
+        assert all(torch.equal(plain.actor_plans(b)[n], plain.actor_plans(b2)[n]) for n in plain.actors)

@@ -39,6 +39,26 @@ def waypoint_mask(kind: str, n: int) -> Tensor | None:
     raise ValueError(f"waypoint mask {kind!r} unknown; allowed: {', '.join(MASKS)}")
 
 
+EGO_STATUS: dict[str, int] = {"none": 0, "velocity": 2, "history": 4}
+
+
+def ego_status_features(ego_his_trajs: Tensor, kind: str, dt: float = 0.5) -> Tensor | None:
+    """The ego-status input of ``model.ego_status`` (VAD / NAVSIM style; the paper uses none).
+
+    ``ego_his_trajs [B, 2, 2]`` (the two past displacements, oldest first) ->
+    ``"velocity"``: the current velocity ``[B, 2]`` (m/s, the last displacement / dt);
+    ``"history"``: both past velocities ``[B, 4]``; ``"none"``: None.
+    """
+    if kind not in EGO_STATUS:
+        raise ValueError(f"model.ego_status={kind!r} is not one of {', '.join(EGO_STATUS)}")
+    if kind == "none":
+        return None
+    if ego_his_trajs.dim() != 3 or ego_his_trajs.shape[1:] != (2, 2):
+        raise ValueError(f"ego status needs ego_his_trajs [B, 2, 2], got {tuple(ego_his_trajs.shape)}")
+    v = ego_his_trajs / dt
+    return v[:, -1] if kind == "velocity" else v.flatten(1)
+
+
 def mlp(dims: list[int]) -> nn.Sequential:
     """Linear layers ``dims[0] -> ... -> dims[-1]`` with ReLU between them (none after the last)."""
     layers: list[nn.Module] = []
@@ -76,6 +96,7 @@ class Actor(nn.Module):
         sigma_max: float = 5.0,
         latent: dict | None = None,
         stochastic: bool = True,
+        ego_status_dims: int = 0,
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -99,6 +120,8 @@ class Actor(nn.Module):
         self.planning_head = mlp([embed_dims, embed_dims, embed_dims, n_modes * 2])
         self.stochastic_head = mlp([embed_dims, embed_dims, embed_dims, n_modes]) if stochastic else None
         self.register_buffer("anchor", torch.zeros(n_modes, n_steps, 2))
+        # ego status (optional, not in the paper): an MLP embedding added to every waypoint feature
+        self.ego_embed = mlp([ego_status_dims, embed_dims, embed_dims]) if ego_status_dims > 0 else None
 
     @property
     def stochastic(self) -> bool:
@@ -167,9 +190,19 @@ class Actor(nn.Module):
         """``refine`` then ``heads``: the part of ``plan`` after the waypoint decoder."""
         return self.heads(self.refine(wp), cmd)
 
-    def plan(self, tokens: Tensor, cmd: Tensor) -> dict[str, Tensor]:
-        """``tokens [B, N_t, D], cmd [B, n_modes] -> dict(mu, sigma, modes, wp)``."""
-        return self.plan_from_waypoints(self.waypoints(tokens), cmd)
+    def plan(self, tokens: Tensor, cmd: Tensor, ego: Tensor | None = None) -> dict[str, Tensor]:
+        """``tokens [B, N_t, D], cmd [B, n_modes] -> dict(mu, sigma, modes, wp)``.
+
+        With ``ego_status_dims = k > 0`` the ego status ``ego [B, k]``
+        (:func:`ego_status_features`) is embedded and added to every waypoint feature.
+        """
+        wp = self.waypoints(tokens)
+        if self.ego_embed is not None:
+            if ego is None or ego.shape != (tokens.shape[0], self.ego_embed[0].in_features):
+                got = None if ego is None else tuple(ego.shape)
+                raise ValueError(f"Actor: ego status [B, {self.ego_embed[0].in_features}] needed, got {got}")
+            wp = wp + self.ego_embed(ego)[:, None]
+        return self.plan_from_waypoints(wp, cmd)
 
     def forward(
         self, feats: Tensor, hw: tuple[int, int], lidar2img: Tensor, img_hw: tuple[int, int], cmd: Tensor
