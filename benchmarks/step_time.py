@@ -8,18 +8,34 @@ Paper: 2.0 (Table "Training time"); target: at most 1.3.
     python benchmarks/step_time.py [--sizes demo paper] [--steps 5]
 
 On CPU the paper config runs at a reduced image size (--paper-image WxH,
-default 320x192): stated in the output. Last line: ``step_time_ratio_paper: <value>``.
+default 320x192): stated in the output. Last line: ``step_time_ratio_<last size>: <value>``.
+
+With ``demo`` in ``--sizes`` it also measures the training throughput (samples/s, data
+loading excluded) of configs/demo.yaml as it is today against candidate faster settings
+(issue 14): a sky crop (image height ``--crop-height``; speed only, the batch's cameras are
+not cropped), ``channels_last``, one intra-op thread, twice the batch, and ``torch.compile``
+of the encoder with ``--compile``. The settings' steps are interleaved round by round, so
+load from other processes hits all of them; medians are reported. Each step's CPU time is
+reported too: for a 1-thread setting it is the step's time on an idle core whatever the
+load, so those columns compare the sizes without the load's noise. Then a CPU-time profile
+(backbone, latent decoders, world model, critics, the rest of the forward, backward,
+optimiser) of today's step, today's at 1 thread and the best 1-thread setting.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import torch
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from coirl.module import CoIRLModule  # noqa: E402
@@ -94,6 +110,239 @@ def profile_coirl(m: CoIRLModule, batch: dict) -> dict[str, float]:
     return t
 
 
+# ------------------------------------------------------------------ demo throughput (issue 14)
+REPO = Path(__file__).resolve().parents[1]
+DEMO_CONFIG = REPO / "configs" / "demo.yaml"
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``, nested dicts merged key by key (as the config chain reads)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def demo_config(path: Path = DEMO_CONFIG) -> tuple[dict, dict]:
+    """(model kwargs, data section) of ``path`` read over its ``# base:`` chain."""
+    from coirl.cli import config_bases
+
+    model: dict = {}
+    data: dict = {}
+    for f in config_bases(str(path)):
+        doc = yaml.safe_load(Path(f).read_text()) or {}
+        model = _merge(model, doc.get("model") or {})
+        data = _merge(data, doc.get("data") or {})
+    model["backbone_weights"] = None  # speed only: random weights, offline
+    return model, data
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One way of running the demo's training step. ``image`` (W, H); ``threads`` None: torch's default."""
+
+    name: str
+    image: tuple[int, int]
+    batch: int
+    threads: int | None = None
+    channels_last: bool = False
+    compile: bool = False
+
+
+def demo_settings(data: dict, compile_: bool, crop_height: int = 80) -> list[Setting]:
+    """Today's demo (configs/demo.yaml, torch's default threads) first, then candidates that
+    change one thing each, at the default and at one intra-op thread, then the combination."""
+    w, h = data["image_size"]
+    b = data["batch_size"]
+    if not 0 < crop_height <= h:
+        raise ValueError(f"--crop-height {crop_height}: expected 1..{h} (the demo image height)")
+    crop = (w, crop_height)  # 112 -> 80: the top 32 rows (sky) dropped
+    out = [Setting("today", (w, h), b), Setting("1 thread", (w, h), b, threads=1)]
+    for threads_ in (None, 1):
+        pre = "" if threads_ is None else "1 thread + "
+        out += [
+            Setting(f"{pre}sky crop {crop[0]}x{crop[1]}", crop, b, threads=threads_),
+            Setting(f"{pre}channels_last", (w, h), b, threads=threads_, channels_last=True),
+            Setting(f"{pre}batch {2 * b}", (w, h), 2 * b, threads=threads_),
+        ]
+    out.append(Setting("1 thread + crop + channels_last", crop, b, threads=1, channels_last=True))
+    if compile_:
+        out.append(Setting("1 thread + crop + c_last + compile", crop, b, threads=1, channels_last=True, compile=True))
+    return out
+
+
+class PartTimer:
+    """CPU time (``time.process_time``, all threads of the process) of named submodules'
+    forwards, summed over one step; on CUDA, wall time after a synchronise.
+
+    ``parts``: name -> list of modules; every call of a module adds to its part.
+    """
+
+    def __init__(self, parts: dict[str, list[torch.nn.Module]]) -> None:
+        self.clock = time.perf_counter if DEVICE.type == "cuda" else time.process_time
+        self.total: dict[str, float] = {k: 0.0 for k in parts}
+        self._start: dict[int, float] = {}
+        self._handles = []
+        for name, mods in parts.items():
+            for mod in mods:
+                self._handles.append(mod.register_forward_pre_hook(self._pre))
+                self._handles.append(mod.register_forward_hook(self._post(name)))
+
+    def _pre(self, mod, args) -> None:
+        sync()
+        self._start[id(mod)] = self.clock()
+
+    def _post(self, name: str):
+        def hook(mod, args, out) -> None:
+            sync()
+            self.total[name] += self.clock() - self._start.pop(id(mod))
+        return hook
+
+    def remove(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+def model_parts(m: CoIRLModule) -> dict[str, list[torch.nn.Module]]:
+    """The profile's parts: backbone (encoder), latent decoders, world model, critics."""
+    actors = [*m.actors.values(), *([m.behaviour_actor] if getattr(m, "behaviour_actor", None) is not None else [])]
+    critics = [c for c in (m.critic, m.reference_critic) if c is not None]
+    return {"backbone": [m.encoder], "latent decoders": [a.latent for a in actors], "world model": [m.world_model],
+            "critics": critics}
+
+
+@contextlib.contextmanager
+def threads(n: int | None) -> Iterator[None]:
+    """``torch.set_num_threads(n)`` inside the block (None: unchanged)."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+class DemoRun:
+    """A demo-config model, its optimisers and one batch, for one :class:`Setting`."""
+
+    def __init__(self, setting: Setting, model_kw: dict, past: int) -> None:
+        torch.manual_seed(0)
+        self.s = setting
+        self.m = CoIRLModule(**model_kw).to(DEVICE)
+        self.opts, _ = self.m.configure_optimizers()
+        w, h = setting.image
+        self.batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v
+                      for k, v in make_batch(B=setting.batch, A=16, H=h, W=w, past=past).items()}
+        if setting.channels_last:
+            self.m.encoder.to(memory_format=torch.channels_last)
+        if setting.compile:
+            self.m.encoder = torch.compile(self.m.encoder)
+        self.clip = self.m.hparams.grad_clip
+
+    def step(self, clock=time.perf_counter) -> dict[str, float]:
+        """One training step (forward, backward, clip, optimiser steps): seconds of each phase by
+        ``clock``, and ``cpu``: CPU seconds of the process (all its threads) over the step."""
+        with threads(self.s.threads):
+            c0 = time.process_time()
+            t0 = clock()
+            parts, _, _ = self.m.compute_losses(self.batch, step=10**6)  # every loss on
+            total = sum(parts.values())
+            sync()
+            t1 = clock()
+            for o in self.opts:
+                o.zero_grad(set_to_none=True)
+            total.backward()
+            sync()
+            t2 = clock()
+            if self.clip:
+                torch.nn.utils.clip_grad_norm_(self.m.parameters(), self.clip)
+            for o in self.opts:
+                o.step()
+            if getattr(self.m, "behaviour_actor", None) is not None and self.m.rl_name is not None:
+                self.m.behaviour_actor.load_state_dict(self.m.actors[self.m.rl_name].state_dict())
+            sync()
+            t3 = clock()
+            cpu = time.process_time() - c0
+        return {"forward": t1 - t0, "backward": t2 - t1, "optimiser": t3 - t2, "step": t3 - t0, "cpu": cpu}
+
+    def profile(self) -> dict[str, float]:
+        """CPU seconds per part of one step (:class:`PartTimer`): the hooked modules' forwards,
+        the rest of the forward (planning heads, sampling, rewards, losses), backward, optimiser."""
+        timer = PartTimer(model_parts(self.m))
+        try:
+            t = self.step(clock=timer.clock)
+        finally:
+            timer.remove()
+        prof = dict(timer.total)
+        prof["rest of forward (RL sampling, rewards, heads, losses)"] = t["forward"] - sum(timer.total.values())
+        prof["backward"] = t["backward"]
+        prof["optimiser (clip, AdamW, behaviour copy)"] = t["optimiser"]
+        return prof
+
+
+def _load() -> float:
+    """The 1-minute load average (nan where the OS has none)."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return float("nan")
+
+
+def throughput(rounds: int, compile_: bool = False, crop_height: int = 80) -> dict[str, float]:
+    """Samples/s of each demo setting (median over ``rounds`` interleaved steps); prints a table,
+    the profile of today's and the best setting, and ``demo_speedup`` (best / today)."""
+    torch.set_flush_denormal(True)
+    model_kw, data = demo_config()
+    past = int(data.get("num_past_frames", 0))
+    settings = demo_settings(data, compile_, crop_height)
+    t0 = time.perf_counter()
+    runs = [DemoRun(s, model_kw, past) for s in settings]
+    for r in runs:  # warm-up (and compilation)
+        r.step()
+        r.step()
+    print(f"[demo throughput] configs/demo.yaml model, {len(runs)} settings built and warmed up in "
+          f"{time.perf_counter() - t0:.0f} s; torch threads default {torch.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, {rounds} interleaved rounds on {DEVICE.type}")
+    times: dict[str, list[float]] = {r.s.name: [] for r in runs}
+    cpus: dict[str, list[float]] = {r.s.name: [] for r in runs}
+    loads = []
+    for _ in range(rounds):
+        loads.append(_load())
+        for r in runs:
+            t = r.step()
+            times[r.s.name].append(t["step"])
+            cpus[r.s.name].append(t["cpu"])
+    print(f"[demo throughput] 1-min load average at each round: {' '.join(f'{x:.1f}' for x in loads)} "
+          f"(other processes share the cores: compare within this run only)")
+    rate = {r.s.name: r.s.batch / statistics.median(times[r.s.name]) for r in runs}
+    per_cpu = {r.s.name: r.s.batch / statistics.median(cpus[r.s.name]) for r in runs}
+    base, base_cpu = rate[settings[0].name], per_cpu[settings[1].name]
+    print(f"    {'setting':<34} {'image':>7} {'batch':>5} {'median ms':>10} {'samples/s':>10} {'x today':>8}"
+          f" {'CPU ms':>8} {'samples/CPU-s':>14} {'x 1 thread':>10}")
+    for r in runs:
+        n = r.s.name
+        print(f"    {n:<34} {r.s.image[0]:>3}x{r.s.image[1]:<3} {r.s.batch:>5} {statistics.median(times[n]) * 1e3:>10.1f} "
+              f"{rate[n]:>10.2f} {rate[n] / base:>8.2f} {statistics.median(cpus[n]) * 1e3:>8.1f} "
+              f"{per_cpu[n]:>14.2f} {per_cpu[n] / base_cpu:>10.2f}")
+    print("    (samples/CPU-s of a 1-thread setting is its rate on an idle core, whatever the load; "
+          "x 1 thread compares it with today's sizes at 1 thread)")
+    best = max(runs, key=lambda r: rate[r.s.name])
+    best_cpu = max(runs, key=lambda r: per_cpu[r.s.name] if r.s.threads == 1 else 0.0)
+    for r in dict.fromkeys([runs[0], runs[1], best_cpu]):
+        prof = r.profile()
+        total = sum(prof.values())
+        print(f"[demo throughput] CPU profile of one step, {r.s.name} ({total * 1e3:.1f} CPU ms, data excluded):")
+        for k, v in prof.items():
+            print(f"    {k:<54} {v * 1e3:8.1f} ms  {100 * v / total:5.1f}%")
+    print(f"demo_samples_per_s_today: {base:.2f}")
+    print(f"demo_samples_per_s_best: {rate[best.s.name]:.2f} ({best.s.name})")
+    print(f"demo_samples_per_cpu_s_best_1_thread: {per_cpu[best_cpu.s.name]:.2f} ({best_cpu.s.name}; "
+          f"today's sizes at 1 thread: {base_cpu:.2f})")
+    print(f"demo_speedup: {rate[best.s.name] / base:.2f}")
+    return rate
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", nargs="+", default=["demo", "paper"], choices=list(SIZES))
@@ -101,6 +350,9 @@ def main() -> None:
     ap.add_argument("--demo-image", default="192x112")
     ap.add_argument("--paper-image", default="320x192")
     ap.add_argument("--demo-batch", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=5, help="throughput: interleaved steps per demo setting")
+    ap.add_argument("--compile", action="store_true", help="throughput: add torch.compile settings (slow to build)")
+    ap.add_argument("--crop-height", type=int, default=80, help="throughput: image height of the sky-crop settings")
     args = ap.parse_args()
     torch.set_flush_denormal(True)  # as CoIRLModule.setup does
     ratios = {}
@@ -142,6 +394,8 @@ def main() -> None:
         for k, v in sorted(prof.items(), key=lambda kv: -kv[1]):
             print(f"    {k:<28} {v * 1e3:8.1f} ms  {100 * v / total:5.1f}%")
         print(f"[{size}] deployed planner latency CoIRL-AD / LAW: {lat['coirl'] / lat['law']:.3f}")
+    if "demo" in args.sizes:
+        throughput(args.rounds, compile_=args.compile, crop_height=args.crop_height)
     for size, r in ratios.items():
         print(f"step_time_ratio_{size}: {r:.3f}")
 
