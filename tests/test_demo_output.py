@@ -13,7 +13,7 @@ import torch
 from coirl.cli import QUIET_LOG_PREFIXES, QUIET_WARNINGS, _quiet_libraries
 from coirl.cli import run as main
 from coirl.report import COLUMNS
-from tests.conftest import cli_args
+from tests.conftest import REPO, cli_args
 
 
 def _quiet(message: str) -> bool:
@@ -60,3 +60,11 @@ def test_num_threads_below_one_is_a_user_error(tiny_world, capsys):
         main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=("--num_threads", "0"))])
     assert exit_.value.code == 2
     assert "coirl: error: --num_threads must be >= 1 or null, got 0" in capsys.readouterr().err
+
+
+def test_coirl_test_prints_no_lightning_box_by_default(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["test", "--config", str(REPO / "configs/demo.yaml"), "--print_config"])
+    assert exit_.value.code == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "verbose: false" in lines and "test_after_fit: true" in lines
