@@ -272,11 +272,13 @@ class CoIRLModule(pl.LightningModule):
         self.q_fuse = nn.Linear(embed_dims + 2 * n_steps, embed_dims) if rl_method == "cql" else None
         self.register_buffer("mean_traj_table", torch.zeros(3, n_steps, 2), persistent=True)
         self.metrics = nn.ModuleDict()
-        for stage in ("val", "test"):
+        for stage in ("val", "test", "trainslice"):
             for name in [*names, "const_vel", "mean_cmd"]:
+                prefix = "train_slice" if stage == "trainslice" else stage
                 self.metrics[f"{stage}_{name}"] = PlanningMetrics(
-                    protocol=metric_protocol, averaging=metric_averaging, prefix=f"{stage}/{name}/"
+                    protocol=metric_protocol, averaging=metric_averaging, prefix=f"{prefix}/{name}/"
                 )
+        self._slice_seen = False
         self.skipped_steps = 0
         self._idle_cache: dict[tuple[str, ...], list[nn.Parameter]] = {}  # touch_idle_parameters
         self._figure_sample: dict[str, Any] | None = None
@@ -649,7 +651,14 @@ class CoIRLModule(pl.LightningModule):
             self.metrics[f"{stage}_{name}"].update(p, batch, errors=errors[name])
         return plans, errors
 
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        """Validation (loader 0) and, with ``--data.train_slice_scenes``, the fixed slice of the
+        training split (loader 1, logged as ``train_slice/...``): the two curves side by side
+        tell over- from under-fitting."""
+        if dataloader_idx == 1:
+            self._eval_step("trainslice", batch, batch_idx)
+            self._slice_seen = True
+            return
         plans, _ = self._eval_step("val", batch, batch_idx)
         if batch_idx == 0 and self.log_figures:
             self._figure_sample = {"batch": {k: (v[:1].cpu() if torch.is_tensor(v) else v[:1]) for k, v in batch.items()},
@@ -687,6 +696,9 @@ class CoIRLModule(pl.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
+        if self._slice_seen:
+            self._log_metrics("trainslice")
+            self._slice_seen = False
         if self._figure_sample is not None and self.logger is not None and hasattr(self.logger.experiment, "add_figure"):
             import matplotlib.pyplot as plt
 

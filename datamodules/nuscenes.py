@@ -119,7 +119,8 @@ def select_indices(cache: Cache, splits: dict[str, list[str]], split: str, citie
     return idx
 
 
-def split_holdout(cache: Cache, idx: np.ndarray, n_scenes: int) -> tuple[np.ndarray, np.ndarray]:
+def split_holdout(cache: Cache, idx: np.ndarray, n_scenes: int,
+                  option: str = "--data.holdout_scenes") -> tuple[np.ndarray, np.ndarray]:
     """(kept, held out) cache indices: ``n_scenes`` of the ``S`` scenes of ``idx`` (in order
     of appearance) are held out, evenly spaced: scene positions ``(2j + 1) S // (2 n)``.
 
@@ -129,7 +130,7 @@ def split_holdout(cache: Cache, idx: np.ndarray, n_scenes: int) -> tuple[np.ndar
     scene_of = cache.arrays["scene_idx"][idx]
     scenes = list(dict.fromkeys(scene_of.tolist()))
     if n_scenes >= len(scenes):
-        raise DataError(f"--data.holdout_scenes={n_scenes} must be smaller than the train split's "
+        raise DataError(f"{option}={n_scenes} must be smaller than the train split's "
                         f"{len(scenes)} scenes")
     held = {scenes[(2 * j + 1) * len(scenes) // (2 * n_scenes)] for j in range(n_scenes)}
     out = np.isin(scene_of, sorted(held))
@@ -446,6 +447,9 @@ class NuScenesDataModule(L.LightningDataModule):
             (evenly spaced in split order, see :func:`split_holdout`): they form the
             ``holdout`` set that ``Competition(score_on="holdout")`` scores the actors
             on. 0 (default, the paper): every train scene is trained on.
+        train_slice_scenes: evaluate this many train scenes (evenly spaced among the trained
+            ones) beside validation, as a second validation loader (``train_slice/...``
+            metrics): a diagnostic of over- and under-fitting. 0 (default): none.
         seed: train shuffling seed.
         prepare_workers: processes of the cache build (None: automatic).
     """
@@ -462,7 +466,7 @@ class NuScenesDataModule(L.LightningDataModule):
                  num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
                  synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
                  image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
-                 holdout_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None):
+                 holdout_scenes: int = 0, train_slice_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None):
         super().__init__()
         self.save_hyperparameters()
         if len(image_size) != 2 or min(image_size) < 1:
@@ -471,6 +475,8 @@ class NuScenesDataModule(L.LightningDataModule):
             raise DataError(f"--data.num_past_frames must be >= 0, got {num_past_frames}")
         if max_agents is not None and max_agents < 1:
             raise DataError(f"--data.max_agents must be >= 1 or null, got {max_agents}")
+        if train_slice_scenes < 0:
+            raise DataError(f"--data.train_slice_scenes must be >= 0, got {train_slice_scenes}")
         if holdout_scenes < 0:
             raise DataError(f"--data.holdout_scenes must be >= 0, got {holdout_scenes}")
         if not 0.0 <= grid_mask_prob <= 1.0:
@@ -535,6 +541,11 @@ class NuScenesDataModule(L.LightningDataModule):
         if which == "holdout" and hp.holdout_scenes == 0:
             raise DataError("the holdout set is empty: set --data.holdout_scenes > 0 "
                             "(needed by Competition(score_on='holdout'))")
+        if which == "train_slice":
+            train = self.indices("train")
+            if hp.train_slice_scenes == 0:
+                raise DataError("the train slice is empty: set --data.train_slice_scenes > 0")
+            return split_holdout(cache, train, hp.train_slice_scenes, option="--data.train_slice_scenes")[1]
         key = "train" if which == "holdout" else which
         split, cities, tokens = {
             "train": (hp.train_split, hp.train_cities, None),
@@ -591,7 +602,10 @@ class NuScenesDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
 
-    def val_dataloader(self) -> DataLoader:
+    def val_dataloader(self) -> DataLoader | list[DataLoader]:
+        """The validation loader, and the train-slice loader second with ``train_slice_scenes``."""
+        if self.hparams.train_slice_scenes > 0:
+            return [self._loader("val", shuffle=False), self._loader("train_slice", shuffle=False)]
         return self._loader("val", shuffle=False)
 
     def test_dataloader(self) -> DataLoader:

@@ -245,3 +245,22 @@ def test_holdout_scenes_split_the_train_split(root):
         make_dm(root, holdout_scenes=-1)
     with pytest.raises(DataError, match="holdout set is empty"):
         full.indices("holdout")
+
+
+def test_train_slice_is_a_second_val_loader_of_trained_scenes(root):
+    """--data.train_slice_scenes: evenly spaced scenes among those trained on (held-out ones
+    excluded), served as the second validation loader."""
+    dm = make_dm(root, holdout_scenes=1, train_slice_scenes=2)
+    cache = dm._load()
+    scene = lambda idx: sorted({cache.meta["scenes"][s] for s in cache.arrays["scene_idx"][idx]})  # noqa: E731
+    # trained scenes 1, 2, 4 (3 is held out); 2 of 3 at positions (2j + 1) * 3 // 4 = 0, 2
+    assert scene(dm.indices("train_slice")) == ["scene-0001", "scene-0004"]
+    assert set(dm.indices("train_slice")) <= set(dm.indices("train"))
+    loaders = dm.val_dataloader()
+    assert isinstance(loaders, list) and len(loaders) == 2
+    assert {t for b in loaders[1] for t in b["token"]} == {cache.meta["tokens"][i] for i in dm.indices("train_slice")}
+    assert not isinstance(make_dm(root).val_dataloader(), list)
+    with pytest.raises(DataError, match="train_slice_scenes=3 must be smaller"):
+        make_dm(root, holdout_scenes=1, train_slice_scenes=3).indices("train_slice")
+    with pytest.raises(DataError, match="train_slice_scenes must be >= 0"):
+        make_dm(root, train_slice_scenes=-1)

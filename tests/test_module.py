@@ -428,3 +428,14 @@ def test_ego_status_reaches_the_plan(kind, dims):
     plain = CoIRLModule(**TINY).eval()
     with torch.no_grad():
         assert all(torch.equal(plain.actor_plans(b)[n], plain.actor_plans(b2)[n]) for n in plain.actors)
+
+
+def test_train_slice_metrics_are_logged_apart_from_val():
+    """Loader 1 of validation (the train slice) updates train_slice/* metrics only."""
+    m = CoIRLModule(**TINY).eval()
+    b = make_batch(B=2)
+    with torch.no_grad():
+        m.validation_step(b, 0, dataloader_idx=1)
+    assert m._slice_seen
+    assert int(m.metrics["trainslice_il"].compute()["train_slice/il/count"]) == 2
+    assert m.metrics["val_il"].update_count == 0
