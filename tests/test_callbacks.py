@@ -152,7 +152,7 @@ class HoldoutModule(FakeModule):
     def encode_frames(self, img, img_past=None):
         return {"n": img.shape[0]}
 
-    def perceive(self, actor, img, lidar2img, cmd, img_past=None, frames=None):
+    def perceive(self, actor, img, lidar2img, cmd, img_past=None, frames=None, ego_his=None):
         self.modes.append(self.training)
         mu = self._batch["ego_fut_trajs"].clone()
         if actor == "rl":
