@@ -29,6 +29,10 @@
 # Not used: model.plan_anchor mean (planning heads as residuals to the per-command mean).
 #   Over seeds 0, 1, 3, 5 it beat the mean in 2 of 4 (3.682 / 3.777 / 3.725 / 3.766 m);
 #   without it seeds 0-6 beat it in 6 of 7 (both single frame).
+# World v2 (56 scenes x 28 keyframes; the road class sets speed, lanes and markings) and the
+#   release's frame T-3 supervision, seed 0: IL actor 3.231 m, RL 3.213 m, per-command mean
+#   3.234 m, constant velocity 2.293 m; the mean given the true current speed would reach
+#   1.668 m (`coirl data ceilings`). The camera planner still does not read the speed.
 model:
   backbone: small_cnn
   backbone_weights: null  # random init, offline (the paper configs load ImageNet weights)
@@ -55,6 +59,7 @@ data:
   image_size: [192, 112]
   augment: false
   holdout_scenes: 3
+  train_slice_scenes: 3  # train_slice/* in TensorBoard: L2 on 3 trained scenes beside val
   num_past_frames: 1
   batch_size: 8
   num_workers: 2
@@ -88,6 +93,7 @@ trainer:
         p: 0.5
         score: l2
         score_on: holdout
+        gap_scale: 1.0  # thresholds 1 / 10 as measured on the l2 score (about 3.5 would match the release score's scale)
     - class_path: coirl.callbacks.CompetitionDiagnostics
       init_args:
         every_n_steps: 10

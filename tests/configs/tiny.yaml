@@ -19,6 +19,7 @@ data:
   num_workers: 0
   augment: false
   synthesize: false
+  train_slice_scenes: 0  # the tiny world has too few train scenes for the demo's slice
 trainer:
   accelerator: cpu
   devices: 1
