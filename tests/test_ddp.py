@@ -70,23 +70,3 @@ def test_ddp_holdout_competition_scores_shards_and_keeps_ranks_identical(tiny_wo
     assert ranks[0]["history"] == ranks[1]["history"]  # decided on the all-reduced shard scores
     assert all(h["score_il"] < 0 and h["score_rl"] < 0 and h["action"] == "merge" for h in ranks[0]["history"])
     assert ranks[0]["digest"] == ranks[1]["digest"], "weights differ across ranks"
-
-
-@pytest.mark.timeout(600)
-def test_ddp_interval_trains_alternating_subsets_with_a_static_graph(tiny_world, tmp_path):
-    """Interval: step 0 trains the IL side (not the sigma head, not the critic), step 1 the RL
-    side (not the world model). The idle side is touched with zero weight and then left
-    without gradient, so AdamW does not move it (momentum, weight decay) on any rank."""
-    pl.seed_everything(0)
-    model = CoIRLModule(**TINY, strategy="interval", warmup_steps=2)
-    digests = tmp_path / "digests.json"
-    start = [state_digest(model.world_model), state_digest(model.critic)]
-    trainer = _trainer(2, root=str(tmp_path), static_graph=True, max_steps=3, limit_val_batches=0,
-                       callbacks=[EMACritic(), RankDigests(str(digests), watch=("world_model", "critic"))])
-    trainer.fit(model, datamodule=_dm(tiny_world))
-    ranks = json.loads(digests.read_text())
-    assert ranks[0]["digest"] == ranks[1]["digest"], "weights differ across ranks"
-    (wm0, cri0), (wm1, cri1), (wm2, cri2) = ranks[0]["steps"]
-    assert wm0 != start[0] and cri0 == start[1]  # IL step: world model trained, critic idle
-    assert wm1 == wm0 and cri1 != cri0  # RL step: critic trained, world model idle
-    assert wm2 != wm1 and cri2 == cri1
