@@ -271,7 +271,8 @@ def _data_cli(argv: list[str]) -> None:
 
         dm = NuScenesDataModule(dataroot=args.dataroot, version=args.version, train_split=args.train_split,
                                 val_split=args.val_split, holdout_scenes=args.holdout_scenes, image_cache=False)
-        print(format_ceilings(ceilings(dm._load().arrays, dm.indices("train"), dm.indices("val"))))
+        train, val = dm.indices("train"), dm.indices("val")  # loads (and if needed builds) the cache
+        print(format_ceilings(ceilings(dm.cache.arrays, train, val)))
     else:
         from coirl.datamodules import build_longtail
 
