@@ -319,3 +319,19 @@ def test_road_class_sets_lanes_markings_and_limit(location):
     _, ego_tr, *_ = simulate_scene(plan)
     limit = st.speed_limits[plan.road_class]
     assert 0.92 * limit - 1e-6 <= ego_tr.v[0] <= limit + 1e-6
+
+
+def test_ground_texture_survives_the_demo_resolution():
+    """World v3's ground texture: deterministic per seed, and its coarse part (what the cameras
+    still resolve at demo resolution, and what model.motion matches) survives 1.2 m averaging,
+    which the 0.2 m grain of world v2 (std 5) did not (std ~0.8 after averaging)."""
+    import numpy as np
+
+    from coirl.datamodules.synth.cameras import TEXTURE_COARSE_STD, ground_texture
+
+    a = ground_texture(np.random.default_rng(3), 240, 360, 0.2)
+    assert a.shape == (240, 360, 1) and a.dtype == np.int16
+    assert np.array_equal(a, ground_texture(np.random.default_rng(3), 240, 360, 0.2))
+    blocks = a[..., 0].reshape(40, 6, 60, 6).mean((1, 3))
+    assert blocks.std() > 0.5 * TEXTURE_COARSE_STD
+    assert abs(float(a.mean())) < 2.0

@@ -113,8 +113,7 @@ class BevRaster:
             self._fill(p, st.marking)
         for arm, p in zip(world.arms.values(), world.crossings):
             self._zebra(arm, world, st.crossing)
-        noise = rng.normal(0.0, 5.0, size=(rows, cols, 1)).astype(np.int16)
-        self.img = np.clip(self.img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        self.img = np.clip(self.img.astype(np.int16) + ground_texture(rng, rows, cols, res), 0, 255).astype(np.uint8)
 
     def to_px(self, xy) -> np.ndarray:
         xy = np.asarray(xy, float)
@@ -164,6 +163,28 @@ class BevRaster:
         np.clip(c, 0, self.img.shape[1] - 1, out=c)
         np.clip(r, 0, self.img.shape[0] - 1, out=r)
         return self.img[r, c]
+
+
+TEXTURE_FINE_STD = 5.0  # grey levels, per raster cell (grain)
+TEXTURE_COARSE_STD = 14.0  # grey levels, smooth blobs of ~TEXTURE_COARSE_M (wear, patches, stains)
+TEXTURE_COARSE_M = 1.2
+
+
+def ground_texture(rng: np.random.Generator, rows: int, cols: int, res: float) -> np.ndarray:
+    """World-fixed brightness texture ``[rows, cols, 1]`` int16 added to every ground cell.
+
+    Fine grain (one value per ``res`` cell) plus smooth blobs about ``TEXTURE_COARSE_M`` wide
+    (a coarse normal field, bilinearly upsampled). Worn asphalt, patches and stains are what
+    makes the ground's motion between two frames visible in real cameras: with the grain alone
+    (world v2), a 0.2 m pattern averaged away at demo resolution, the flat-ground matching of
+    frames T-1 and T (``model.motion``) locked onto agents moving with the ego (world v3).
+    """
+    step = max(int(round(TEXTURE_COARSE_M / res)), 1)
+    coarse = rng.normal(0.0, TEXTURE_COARSE_STD, size=(rows // step + 2, cols // step + 2)).astype(np.float32)
+    coarse = cv2.resize(coarse, ((cols // step + 2) * step, (rows // step + 2) * step),
+                        interpolation=cv2.INTER_LINEAR)[:rows, :cols]
+    fine = rng.normal(0.0, TEXTURE_FINE_STD, size=(rows, cols)).astype(np.float32)
+    return np.round(coarse + fine).astype(np.int16)[..., None]
 
 
 def _normals(xy: np.ndarray) -> np.ndarray:

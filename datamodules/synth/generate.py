@@ -41,7 +41,8 @@ from coirl.datamodules.synth.writer import (
 # synth_meta.json, and a dataroot holding an older world is re-synthesised by the DataModule.
 # v2: the road class sets lanes, markings and speed limit, the ego starts at its road's limit,
 # the route / curve / class mix is planned per preset.
-WORLD_VERSION = 2
+# v3: a coarse ground texture (cameras.ground_texture), so the ground visibly moves between frames.
+WORLD_VERSION = 3
 ROUTES = ("left", "right", "straight")
 # The planned route cycle: turns twice as often as straight routes (straight routes still hold
 # S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
