@@ -26,6 +26,8 @@ Temporal variant (``num_past_frames = P > 0``, ours; the data must load the same
 channels before the backbone; ``"tokens"`` encodes every past frame and fuses the latent
 tokens with a Linear layer. Frame T-3 of the world-model loss gets its own past frames
 (``img_prev_past``), so both fusions see real motion on both frames.
+``motion="ground"`` (ours, :mod:`coirl.model.motion`) also compares frames T-1 and T on the
+flat ground with no learned parameter; the actors embed its cost volume like an ego status.
 
 Frame T-3 (paper s.3.1; REFERENCE s.1) is perceived once per step (encoder once, each
 actor that needs it once) and serves the world-model loss and, with ``prev_frame_loss``
@@ -67,6 +69,7 @@ from coirl.baselines import constant_velocity, mean_per_command
 from coirl.metrics import PlanningMetrics, planning_errors
 from coirl.model import Actor, Critic, ImageEncoder, LatentWorldModel
 from coirl.model.actor import EGO_STATUS, ego_status_features
+from coirl.model.motion import MOTIONS, GroundMotion
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
 from coirl.rl import losses as L
@@ -136,6 +139,7 @@ class CoIRLModule(pl.LightningModule):
         plan_anchor: str = "none",
         prev_frame_loss: bool = True,
         ego_status: str = "none",
+        motion: str = "none",
         # integration and RL (paper s.3.3-3.4, Appendix)
         strategy: str = "decoupled",
         rl_start_step: int = 0,
@@ -229,6 +233,12 @@ class CoIRLModule(pl.LightningModule):
         )
         masks = {"il": il_mask, "rl": rl_mask}
         _check_choice("ego_status", ego_status, tuple(EGO_STATUS))
+        _check_choice("motion", motion, MOTIONS)
+        if motion != "none" and num_past_frames < 1:
+            raise ValueError(f"model.motion={motion!r} compares frames T-1 and T: set model.num_past_frames >= 1 "
+                             "(and data.num_past_frames to the same value)")
+        self.motion = GroundMotion() if motion == "ground" else None
+        motion_dims = self.motion.out_dims if self.motion is not None else 0
         self.actors = nn.ModuleDict(
             {
                 n: Actor(
@@ -243,7 +253,7 @@ class CoIRLModule(pl.LightningModule):
                     sigma_max=sigma_max,
                     latent=latent,
                     stochastic=n == self.rl_name,  # a sigma head only where an RL loss reads it
-                    ego_status_dims=EGO_STATUS[ego_status],
+                    ego_status_dims=EGO_STATUS[ego_status] + motion_dims,
                 )
                 for n in names
             }
@@ -285,11 +295,13 @@ class CoIRLModule(pl.LightningModule):
         self._test_records: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ model
-    def encode_frames(self, img: Tensor, img_past: Tensor | None = None) -> dict:
+    def encode_frames(self, img: Tensor, img_past: Tensor | None = None, lidar2img: Tensor | None = None) -> dict:
         """The shared encoder, run once per frame and reused by every actor.
 
         img ``[B, V, 3, H, W]`` (and ``img_past`` ``[B, P, V, 3, H, W]``) -> dict(feats
-        ``[B, V, h*w, D]``, hw, img_hw, past ``[B, P, V, h*w, D]`` (token fusion) or None).
+        ``[B, V, h*w, D]``, hw, img_hw, past ``[B, P, V, h*w, D]`` (token fusion) or None,
+        motion ``[B, k]`` of ``model.motion`` from frames T-1 and T and ``lidar2img [B, V, 4, 4]``,
+        or None).
         """
         P = self.hparams.num_past_frames
         if P > 0 and (img_past is None or img_past.shape[1] != P):
@@ -302,7 +314,12 @@ class CoIRLModule(pl.LightningModule):
         else:
             feats, hw = self.encoder(img)
             past = self.encoder(img_past.flatten(0, 1))[0].unflatten(0, (img.shape[0], P))
-        return {"feats": feats, "hw": hw, "img_hw": tuple(img.shape[-2:]), "past": past}
+        motion = None
+        if self.motion is not None:
+            if lidar2img is None:
+                raise ValueError(f"model.motion={self.hparams.motion!r} needs the frame's lidar2img")
+            motion = self.motion(img, img_past[:, 0], lidar2img)
+        return {"feats": feats, "hw": hw, "img_hw": tuple(img.shape[-2:]), "past": past, "motion": motion}
 
     def perceive(
         self, actor: str, img: Tensor | None, lidar2img: Tensor, cmd: Tensor, img_past: Tensor | None = None,
@@ -317,14 +334,14 @@ class CoIRLModule(pl.LightningModule):
         fused into the current tokens (token fusion).
         """
         if frames is None:
-            frames = self.encode_frames(img, img_past)
+            frames = self.encode_frames(img, img_past, lidar2img)
         feats, hw, h_w = frames["feats"], frames["hw"], frames["img_hw"]
         tokens = self.actors[actor].encode(feats, hw, lidar2img, h_w)
         if self.temporal is not None:
             past = [self.actors[actor].encode(frames["past"][:, p], hw, lidar2img, h_w)
                     for p in range(self.hparams.num_past_frames)]
             tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
-        out = self.actors[actor].plan(tokens, cmd, self.ego_status(ego_his))
+        out = self.actors[actor].plan(tokens, cmd, self.ego_input(frames, ego_his))
         out["tokens"] = tokens
         out["frames"] = frames
         return out
@@ -338,6 +355,13 @@ class CoIRLModule(pl.LightningModule):
         if ego_his is None:
             raise ValueError(f"model.ego_status={kind!r} needs the batch's ego_his_trajs")
         return ego_status_features(ego_his, kind)
+
+    def ego_input(self, frames: dict, ego_his: Tensor | None) -> Tensor | None:
+        """What the actors' ego embedding reads ``[B, k]``: the ego status (``model.ego_status``)
+        and the camera motion features (``frames["motion"]``, ``model.motion``), concatenated;
+        None when both are off."""
+        parts = [x for x in (self.ego_status(ego_his), frames.get("motion")) if x is not None]
+        return torch.cat(parts, dim=-1) if parts else None
 
     def forward(self, batch: dict) -> Tensor:
         """The deployed planner: one actor only. Returns displacements ``[B, n, 2]``."""
@@ -366,7 +390,7 @@ class CoIRLModule(pl.LightningModule):
         """
         if not names:
             return {}
-        frames = self.encode_frames(batch["img_prev"], batch.get("img_prev_past"))
+        frames = self.encode_frames(batch["img_prev"], batch.get("img_prev_past"), batch["lidar2img_prev"])
         return {n: self.perceive(n, None, batch["lidar2img_prev"], batch["ego_fut_cmd_prev"], frames=frames,
                                  ego_his=batch.get("ego_his_trajs_prev"))
                 for n in names}
@@ -423,7 +447,7 @@ class CoIRLModule(pl.LightningModule):
             with torch.no_grad():
                 old = self.behaviour_actor.plan(
                     self.behaviour_actor.encode(feats.detach(), hw, batch["lidar2img"], h_w), batch["ego_fut_cmd"],
-                    self.ego_status(batch.get("ego_his_trajs")),
+                    self.ego_input(cur["frames"], batch.get("ego_his_trajs")),
                 )
             s = sample(old["mu"], old["sigma"], hp.group_size)
             logp_old = s["logp"].detach()
@@ -520,7 +544,7 @@ class CoIRLModule(pl.LightningModule):
         hp = self.hparams
         il_on, rl_on = self.active_losses(step)
         il_on, rl_on = il_on and self.il_name is not None, rl_on and self.rl_name is not None
-        frames = self.encode_frames(batch["img"], batch.get("img_past"))  # once, shared by the actors
+        frames = self.encode_frames(batch["img"], batch.get("img_past"), batch["lidar2img"])  # shared by the actors
         outs = {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames,
                                     ego_his=batch.get("ego_his_trajs"))
                 for name in self.actors}
@@ -635,7 +659,7 @@ class CoIRLModule(pl.LightningModule):
     # ------------------------------------------------------------ evaluation
     def actor_plans(self, batch: dict) -> dict[str, Tensor]:
         """Every actor's mean plan ``[B, n, 2]`` on frame T, the encoder run once."""
-        frames = self.encode_frames(batch["img"], batch.get("img_past"))
+        frames = self.encode_frames(batch["img"], batch.get("img_past"), batch["lidar2img"])
         return {name: self.perceive(name, None, batch["lidar2img"], batch["ego_fut_cmd"], frames=frames,
                                     ego_his=batch.get("ego_his_trajs"))["mu"]
                 for name in self.actors}

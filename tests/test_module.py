@@ -274,7 +274,8 @@ def test_training_step_logs_the_prev_frame_losses():
 
 
 # ------------------------------------------------------------------ every built parameter is trained (issue 13.9)
-DEMO_LIKE = dict(il_mask="inverse", rl_mask="inverse", wm_state_grad=False, rl_init_from_il=True, num_past_frames=1)
+DEMO_LIKE = dict(il_mask="inverse", rl_mask="inverse", wm_state_grad=False, rl_init_from_il=True, num_past_frames=1,
+                 motion="ground")
 
 
 def _no_grad_params(m: CoIRLModule) -> list[str]:
