@@ -16,7 +16,9 @@ A plan (YAML)::
     longtail: {baseline: LAW, model: CoIRL-AD}      # optional: long-tail L2 / collision rows
 
 Every run is ``coirl fit`` + test in this process; its test JSON, diagnostics and
-competition history are read back from its log directory.
+competition history are read back from its log directory. ``results.json`` is rewritten after
+every run, and a rerun of the plan keeps the (run, seed) results already there whose settings
+match (:func:`run_spec`), so an interrupted plan continues where it stopped (``--fresh``: all).
 """
 
 from __future__ import annotations
@@ -107,8 +109,31 @@ def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> 
     return json.loads(test_json.read_text())["summary"]
 
 
-def run_plan(plan_path: str, out: str, extra: list[str] | None = None) -> dict[str, Any]:
-    """Run every (run, seed) of the plan; returns and writes ``<out>/results.json`` and ``results.md``."""
+def run_spec(plan: dict, run: dict, seed: int, extra: list[str]) -> dict[str, Any]:
+    """What decides a (run, seed)'s result: a finished run with the same spec is not run again."""
+    keys = ("name", "config", "overlays", "args")
+    return {"run": {k: run.get(k) for k in keys}, "seed": seed, "dataroot": plan["dataroot"],
+            "preset": plan.get("preset", "bench"), "common": list(plan.get("common", [])), "extra": list(extra)}
+
+
+def _finished(out_dir: Path) -> list[dict]:
+    """The (run, seed) results already in ``<out>/results.json`` (complete or partial)."""
+    path = out_dir / "results.json"
+    if not path.is_file():
+        return []
+    try:
+        return list(json.loads(path.read_text()).get("results", []))
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise ValueError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
+
+
+def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bool = False) -> dict[str, Any]:
+    """Run every (run, seed) of the plan; returns and writes ``<out>/results.json`` and ``results.md``.
+
+    Resumable: ``results.json`` is rewritten (atomically, ``"complete": false``) after every
+    (run, seed), and a (run, seed) whose :func:`run_spec` matches a result already there is
+    skipped, so an interrupted plan continues where it stopped (``fresh``: run everything).
+    """
     from coirl.datamodules import build_longtail
 
     plan = load_plan(plan_path)
@@ -116,10 +141,21 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None) -> dict[s
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = list(extra or [])
     t0 = time.time()
+    done = {json.dumps(r.get("spec"), sort_keys=True): r for r in ([] if fresh else _finished(out_dir))}
     results: list[dict] = []
     for seed in plan["seeds"]:
         for run in plan["runs"]:
-            results.append(_fit_and_test(plan, run, seed, out_dir, extra))
+            spec = run_spec(plan, run, seed, extra)
+            key = json.dumps(spec, sort_keys=True)
+            if key in done:
+                print(f"coirl experiments: {run['name']} seed {seed}: finished earlier, kept", flush=True)
+                results.append(done[key])
+                continue
+            res = _fit_and_test(plan, run, seed, out_dir, extra)
+            res["spec"] = spec
+            results.append(res)
+            partial = {"plan": plan, "plan_file": plan_path, "complete": False, "results": results}
+            atomic_write_text(str(out_dir / "results.json"), json.dumps(partial, indent=1))
     longtail_rows: list[dict] = []
     lt = plan.get("longtail")
     if lt:
@@ -136,6 +172,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None) -> dict[s
         "plan": plan, "plan_file": plan_path, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "command": "coirl experiments " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiments"] else
         f"coirl experiments --plan {plan_path} --out {out}", "seconds": round(time.time() - t0, 1),
+        "run_seconds": round(sum(r.get("seconds", 0.0) for r in results), 1), "complete": True,
         "results": results, "longtail": longtail_rows,
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
@@ -248,7 +285,8 @@ def render_markdown(doc: dict, plots: list[str]) -> str:
     lines = [
         "# Results on the synthetic world",
         "",
-        f"Produced by `{doc['command']}` on {doc['date']} in {doc['seconds'] / 60:.1f} min "
+        f"Produced by `{doc['command']}` on {doc['date']} in {doc.get('run_seconds', doc['seconds']) / 60:.1f} min "
+        "of training and testing "
         f"(plan `{doc['plan_file']}`: dataroot `{plan['dataroot']}`, preset `{plan.get('preset', 'bench')}`, "
         f"seeds {plan['seeds']}, overlays {plan.get('common', [])}).",
         "",
@@ -293,6 +331,7 @@ def experiments_main(argv: list[str]) -> None:
     ap.add_argument("--plan", help="the plan to run (YAML)")
     ap.add_argument("--out", default="docs")
     ap.add_argument("--render-only", action="store_true", help="re-render results.md from <out>/results.json")
+    ap.add_argument("--fresh", action="store_true", help="run every (run, seed), ignoring results already in <out>")
     ap.add_argument("extra", nargs="*", help="extra coirl fit arguments for every run (after --)")
     args = ap.parse_args(argv)
     if args.render_only:
@@ -301,5 +340,5 @@ def experiments_main(argv: list[str]) -> None:
         return
     if not args.plan:
         ap.error("--plan is required (or --render-only)")
-    doc = run_plan(args.plan, args.out, args.extra)
+    doc = run_plan(args.plan, args.out, args.extra, fresh=args.fresh)
     print(f"{len(doc['results'])} runs; results in {Path(args.out) / 'results.md'}")

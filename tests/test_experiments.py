@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import yaml
 
 from coirl.experiments import run_plan
@@ -48,3 +49,48 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     (out / "results.md").unlink()
     render(str(out))
     assert (out / "results.md").read_text() == md
+
+
+def test_runner_resumes_keeping_finished_runs(tmp_path, monkeypatch):
+    """An interrupted plan continues where it stopped: results.json holds every finished (run,
+    seed) as soon as it ends, a rerun keeps those whose settings match and runs the rest."""
+    import coirl.experiments as ex
+
+    calls: list[tuple[str, int]] = []
+    crash = [True]
+
+    def fake_fit(plan, run, seed, out, extra):
+        if (run["name"], seed) == ("B", 1) and crash:
+            crash.clear()
+            raise RuntimeError("the machine went away mid-plan")
+        calls.append((run["name"], seed))
+        cell = {"L2_avg": 1.0 + seed, "Col_avg": 0.5}
+        return {"name": run["name"], "seed": seed, "seconds": 10.0, "config": run["config"], "steps": 5,
+                "test": {"il": cell, "const_vel": cell, "mean_cmd": cell}, "test_json": "", "ckpt": "",
+                "diagnostics": [], "competition": None}
+
+    monkeypatch.setattr(ex, "_fit_and_test", fake_fit)
+    plan = {"dataroot": "d", "seeds": [0, 1], "runs": [{"name": "A", "config": "a.yaml"},
+                                                       {"name": "B", "config": "b.yaml"}]}
+    plan_file = tmp_path / "plan.yaml"
+    plan_file.write_text(yaml.safe_dump(plan))
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="went away"):
+        ex.run_plan(str(plan_file), str(out))
+    partial = json.loads((out / "results.json").read_text())
+    assert partial["complete"] is False
+    assert [(r["name"], r["seed"]) for r in partial["results"]] == [("A", 0), ("B", 0), ("A", 1)]
+    calls.clear()
+    doc = ex.run_plan(str(plan_file), str(out))
+    assert calls == [("B", 1)]  # only the unfinished one ran
+    assert doc["complete"] is True and [(r["name"], r["seed"]) for r in doc["results"]] == [
+        ("A", 0), ("B", 0), ("A", 1), ("B", 1)]
+    assert doc["run_seconds"] == 40.0
+    calls.clear()
+    plan["runs"][0]["args"] = ["--model.lr", "0.01"]  # a changed run is not the finished one
+    plan_file.write_text(yaml.safe_dump(plan))
+    ex.run_plan(str(plan_file), str(out))
+    assert calls == [("A", 0), ("A", 1)]
+    calls.clear()
+    ex.run_plan(str(plan_file), str(out), fresh=True)
+    assert len(calls) == 4
