@@ -298,6 +298,11 @@ def run(argv: list[str] | None = None):
 
             experiments_main(argv[1:])
             return None
+        if argv and argv[0] == "export":
+            from coirl.export import export_main
+
+            export_main(argv[1:])
+            return None
         return _lightning_cli(expand_configs(argv))
     except Exception as err:  # noqa: BLE001 - turned into one line below
         if debug or not _is_user_error(err):

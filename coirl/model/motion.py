@@ -120,6 +120,8 @@ class GroundMotion(nn.Module):
         kept for the next batches (``PROJ_CACHE`` calibrations): a fixed rig is projected once.
         """
         pts = self.pts_now if which == "now" else self.pts_past
+        if torch.compiler.is_exporting():  # coirl export: one traced projection, no Python cache
+            return _project(lidar2img, pts.flatten(0, 1), self.ground_z, h, w)
         key_rows = torch.round(lidar2img.flatten(1).double() * 1000).to(torch.int64)
         inverse = []
         for row in key_rows.cpu().numpy():
