@@ -31,8 +31,12 @@
 #   without it seeds 0-6 beat it in 6 of 7 (both single frame).
 # World v2 (56 scenes x 28 keyframes; the road class sets speed, lanes and markings) and the
 #   release's frame T-3 supervision, seed 0: IL actor 3.231 m, RL 3.213 m, per-command mean
-#   3.234 m, constant velocity 2.293 m; the mean given the true current speed would reach
-#   1.668 m (`coirl data ceilings`). The camera planner still does not read the speed.
+#   3.234 m, constant velocity 2.293 m: the camera planner did not read the speed.
+# - motion ground (world v3, whose ground has a coarse texture): frames T-1 and T compared on
+#   the flat ground, camera-only (coirl/model/motion.py). Seeds 0-4, IL actor test L2 avg:
+#   1.973 / 2.113 / 2.157 / 1.943 / 2.293 m (constant velocity 2.293, per-command mean 3.234;
+#   camera-only with stacked frames it was 3.231 on seed 0);
+#   costs ~0.1 s per iteration.
 model:
   backbone: small_cnn
   backbone_weights: null  # random init, offline (the paper configs load ImageNet weights)
@@ -51,6 +55,7 @@ model:
   wm_state_grad: false
   rl_init_from_il: true
   num_past_frames: 1
+  motion: ground  # frames T-1 and T matched on the flat ground (coirl/model/motion.py): the camera's speed reading
 data:
   dataroot: data/synth-demo
   version: v1.0-synth

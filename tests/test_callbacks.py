@@ -149,7 +149,7 @@ class HoldoutModule(FakeModule):
 
     actor_plans = CoIRLModule.actor_plans  # the real method over the fake encoder and actors
 
-    def encode_frames(self, img, img_past=None):
+    def encode_frames(self, img, img_past=None, lidar2img=None):
         return {"n": img.shape[0]}
 
     def perceive(self, actor, img, lidar2img, cmd, img_past=None, frames=None, ego_his=None):
