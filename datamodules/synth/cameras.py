@@ -226,25 +226,29 @@ class Renderer:
         c, s = math.cos(ego_yaw), math.sin(ego_yaw)
         Rg = np.array([[c, -s], [s, c]])
         out = {}
+        corners = np.stack([cuboid_corners(b) for b in boxes]) if boxes else None  # [B, 8, 3], once per frame
         for ch, cam in self.rig.items():
             ground, hit, sky, haze_w, haze = self.cache[ch]
             img = sky.copy()
             g = hit @ Rg.T + np.asarray(ego_xy, float)
             col = raster.lookup(g).astype(np.float32)
             img[ground] = (col * (1 - haze_w) + haze * haze_w).astype(np.uint8)
-            self._draw_boxes(img, cam, ego_xy, ego_yaw, boxes)
+            self._draw_boxes(img, cam, ego_xy, ego_yaw, boxes, corners)
             out[ch] = img
         return out
 
     @staticmethod
-    def _draw_boxes(img, cam: Camera, ego_xy, ego_yaw: float, boxes: list[dict]) -> None:
-        """Shaded cuboids, farthest first; only camera-facing faces are filled."""
+    def _draw_boxes(img, cam: Camera, ego_xy, ego_yaw: float, boxes: list[dict],
+                    corners: np.ndarray | None = None) -> None:
+        """Shaded cuboids, farthest first; only camera-facing faces are filled.
+        ``corners [B, 8, 3]``: the boxes' :func:`cuboid_corners` (computed here when None)."""
         if not boxes:
             return
         c, s = math.cos(ego_yaw), math.sin(ego_yaw)
         cam_g = np.array([ego_xy[0] + c * cam.t[0] - s * cam.t[1], ego_xy[1] + s * cam.t[0] + c * cam.t[1],
                           cam.t[2]])
-        corners = np.stack([cuboid_corners(b) for b in boxes])  # [B, 8, 3]
+        if corners is None:
+            corners = np.stack([cuboid_corners(b) for b in boxes])  # [B, 8, 3]
         Rge = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
         pe = (corners - np.array([ego_xy[0], ego_xy[1], 0.0])) @ Rge.T
         pc = (pe - cam.t) @ cam.R  # [B, 8, 3] camera frame
