@@ -23,6 +23,26 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
+def run_in_process(*args: str) -> subprocess.CompletedProcess:
+    """``coirl ARGS`` in this process (no ~9 s interpreter and torch start-up): exit status and
+    what it printed. One subprocess test (unknown config key) keeps the real console path."""
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    env = os.environ.pop("COIRL_DEBUG", None)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            main(list(args))
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        if env is not None:
+            os.environ["COIRL_DEBUG"] = env
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
 def test_config_bases_chain(tmp_path):
     (tmp_path / "a.yaml").write_text("model:\n  beta: 1.0\n")
     (tmp_path / "sub").mkdir()
@@ -58,19 +78,20 @@ def test_unknown_config_key_is_one_line(tmp_path):
 
 
 def test_missing_checkpoint_is_one_line(tmp_path):
-    _one_error_line(run_cli("test", "--config", str(REPO / "configs/demo.yaml"), "--ckpt_path", str(tmp_path / "nope.ckpt")),
+    _one_error_line(run_in_process("test", "--config", str(REPO / "configs/demo.yaml"), "--ckpt_path",
+                                   str(tmp_path / "nope.ckpt")),
                     "nope.ckpt")
 
 
 def test_empty_dataroot_is_one_line(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    _one_error_line(run_cli("fit", "--config", str(REPO / "configs/demo.yaml"), "--data.dataroot", str(empty),
-                            "--data.synthesize", "false"), str(empty))
+    _one_error_line(run_in_process("fit", "--config", str(REPO / "configs/demo.yaml"), "--data.dataroot",
+                                   str(empty), "--data.synthesize", "false"), str(empty))
 
 
 def test_print_config(tmp_path):
-    proc = run_cli("fit", "--config", str(REPO / "configs/coirl.yaml"), "--print_config")
+    proc = run_in_process("fit", "--config", str(REPO / "configs/coirl.yaml"), "--print_config")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "beta: 0.005" in proc.stdout and "coirl.callbacks.Competition" in proc.stdout
 
