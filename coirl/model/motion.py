@@ -125,7 +125,7 @@ class GroundMotion(nn.Module):
         key_rows = torch.round(lidar2img.flatten(1).double() * 1000).to(torch.int64)
         inverse = []
         for row in key_rows.cpu().numpy():
-            key = (which, h, w, lidar2img.device.type, row.tobytes())
+            key = (which, h, w, str(lidar2img.device), row.tobytes())
             if key not in self._proj_cache:
                 if len(self._proj_cache) >= PROJ_CACHE:
                     self._proj_cache.pop(next(iter(self._proj_cache)))
