@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.step_time import demo_config  # noqa: E402
-from coirl.export import DeployedPlanner, _example, export_planner, load_exported  # noqa: E402
+from coirl.export import DeployedPlanner, example_inputs, export_planner, load_checkpoint, load_exported  # noqa: E402
 from coirl.module import CoIRLModule  # noqa: E402
 
 
@@ -33,9 +33,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=20)
     args = ap.parse_args()
     if args.ckpt_path:
-        state = torch.load(args.ckpt_path, map_location="cpu", weights_only=False)
-        size = tuple(state["datamodule_hyper_parameters"]["image_size"])
-        m = CoIRLModule.load_from_checkpoint(args.ckpt_path, map_location="cpu", backbone_weights=None)
+        m, size = load_checkpoint(args.ckpt_path)
         what = args.ckpt_path
     else:
         model_kw, data = demo_config()
@@ -48,7 +46,7 @@ def main() -> None:
         t0 = time.perf_counter()
         program = load_exported(export_planner(m, size, Path(tmp) / "planner.pt2"))
         t_export = time.perf_counter() - t0
-    inputs = _example(planner, size, args.batch)
+    inputs = example_inputs(planner, size, args.batch)
     with torch.no_grad():
         eager_out, prog_out = planner(*inputs), program(*inputs)
         for _ in range(2):  # warm-up

@@ -25,53 +25,47 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import torch
+from lightning.fabric.utilities.data import AttributeDict
 from torch import Tensor, nn
 
 from coirl.datamodules.schema import CAMERAS
+from coirl.module import CoIRLModule
 
 FORMATS = ("exported_program", "onnx")
 
 
 class DeployedPlanner(nn.Module):
-    """Encoder + deployed actor of a :class:`CoIRLModule` (shares its weights; eval mode)."""
+    """Encoder + deployed actor of a :class:`CoIRLModule` (shares its weights; eval mode).
 
-    def __init__(self, module) -> None:
+    It holds only those submodules (and a copy of the hyperparameters), and runs the module's
+    own :meth:`CoIRLModule.perceive` path on them, so eager and exported plans cannot drift.
+    """
+
+    encode_frames = CoIRLModule.encode_frames
+    perceive = CoIRLModule.perceive
+    ego_input = CoIRLModule.ego_input
+    ego_status = CoIRLModule.ego_status
+
+    def __init__(self, module: CoIRLModule) -> None:
         super().__init__()
-        hp = module.hparams
+        self.hparams = AttributeDict(module.hparams)
+        self.deploy_actor = str(self.hparams.deploy_actor)
         self.encoder = module.encoder
-        self.actor = module.actors[hp.deploy_actor]
+        self.actors = nn.ModuleDict({self.deploy_actor: module.actors[self.deploy_actor]})
         self.temporal = module.temporal
         self.motion = module.motion
-        self.num_past_frames = int(hp.num_past_frames)
-        self.ego_status = str(hp.ego_status)
+        self.num_past_frames = int(self.hparams.num_past_frames)
         self.inputs = ["img", *(["img_past"] if self.num_past_frames else []), "lidar2img", "cmd",
-                       *(["ego_his"] if self.ego_status != "none" else [])]
+                       *(["ego_his"] if self.hparams.ego_status != "none" else [])]
         self.eval()
 
     def forward(self, img: Tensor, *rest: Tensor) -> Tensor:
-        """Inputs in :attr:`inputs` order -> plan ``[B, n, 2]`` (CoIRLModule.perceive of one actor)."""
-        from coirl.model.actor import ego_status_features
-
+        """Inputs in :attr:`inputs` order -> plan ``[B, n, 2]`` (``CoIRLModule.forward``)."""
         named = dict(zip(self.inputs[1:], rest))
-        img_past, lidar2img, cmd = named.get("img_past"), named["lidar2img"], named["cmd"]
-        h_w = (img.shape[-2], img.shape[-1])
-        if self.temporal is None:
-            feats, hw = self.encoder(img, img_past)
-        else:
-            feats, hw = self.encoder(img)
-        tokens = self.actor.encode(feats, hw, lidar2img, h_w)
-        if self.temporal is not None:
-            past = [self.actor.encode(self.encoder(img_past[:, p])[0], hw, lidar2img, h_w)
-                    for p in range(self.num_past_frames)]
-            tokens = self.temporal(torch.cat([tokens, *past], dim=-1))
-        parts = []
-        if self.ego_status != "none":
-            parts.append(ego_status_features(named["ego_his"], self.ego_status))
-        if self.motion is not None:
-            parts.append(self.motion(img, img_past[:, 0], lidar2img))
-        ego = torch.cat(parts, dim=-1) if parts else None
-        return self.actor.plan(tokens, cmd, ego)["mu"]
+        return self.perceive(self.deploy_actor, img, named["lidar2img"], named["cmd"], named.get("img_past"),
+                             ego_his=named.get("ego_his"))["mu"]
 
 
 def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: str = "exported_program") -> Path:
@@ -79,7 +73,7 @@ def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: st
     if fmt not in FORMATS:
         raise ValueError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
     planner = DeployedPlanner(module)
-    args = _example(planner, image_size, 2)
+    args = example_inputs(planner, image_size, 2)
     batch = torch.export.Dim("batch", min=1, max=4096)
     shapes = ({0: batch}, tuple({0: batch} for _ in args[1:]))  # (img, *rest)
     out = Path(out)
@@ -100,27 +94,22 @@ def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: st
     return out
 
 
-def _example(planner: DeployedPlanner, image_size: tuple[int, int], batch: int) -> tuple[Tensor, ...]:
-    """Example inputs for tracing: random images, a nuScenes-like rig, a straight command."""
-    from coirl.datamodules.synth.cameras import camera_rig
+def example_inputs(planner: DeployedPlanner, image_size: tuple[int, int], batch: int) -> tuple[Tensor, ...]:
+    """Inputs in ``planner.inputs`` order for tracing and timing: random images, the synthetic
+    world's camera rig (:func:`camera_rig`, lidar mounting as the synthetic world writes it),
+    a straight command."""
+    from coirl.datamodules.prepare import make_transform
+    from coirl.datamodules.synth.cameras import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
 
     w, h = image_size
     v = len(CAMERAS)
-    rig = camera_rig((w, h))
+    lidar2ego = make_transform(LIDAR_TRANSLATION, LIDAR_ROTATION.elements)
     mats = []
-    lidar2ego = torch.eye(4, dtype=torch.float64)
-    lidar2ego[:3, :3] = torch.tensor([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    lidar2ego[:3, 3] = torch.tensor([0.943713, 0.0, 1.84023], dtype=torch.float64)
-    for ch in CAMERAS:
-        cam = rig[ch]
-        ego2cam = torch.eye(4, dtype=torch.float64)
-        R = torch.from_numpy(cam.R)
-        ego2cam[:3, :3] = R.T
-        ego2cam[:3, 3] = -R.T @ torch.from_numpy(cam.t)
-        K = torch.eye(4, dtype=torch.float64)
-        K[:3, :3] = torch.from_numpy(cam.K)
-        mats.append(K @ ego2cam @ lidar2ego)
-    lidar2img = torch.stack(mats).float().expand(batch, v, 4, 4).contiguous()
+    for cam in (camera_rig((w, h))[ch] for ch in CAMERAS):
+        K = np.eye(4)
+        K[:3, :3] = cam.K
+        mats.append(K @ np.linalg.inv(make_transform(cam.t, cam.rotation_wxyz)) @ lidar2ego)
+    lidar2img = torch.from_numpy(np.stack(mats)).float().expand(batch, v, 4, 4).contiguous()
     g = torch.Generator().manual_seed(0)
     named = {
         "img": torch.randn(batch, v, 3, h, w, generator=g),
@@ -137,16 +126,9 @@ def load_exported(path: str | Path) -> torch.nn.Module:
     return torch.export.load(str(path)).module()
 
 
-def export_main(argv: list[str]) -> None:
-    from coirl.module import CoIRLModule
-
-    ap = argparse.ArgumentParser(prog="coirl export", description="write the deployed planner alone")
-    ap.add_argument("--ckpt_path", required=True, help="a checkpoint written by coirl fit")
-    ap.add_argument("--config", default=None, help="accepted for symmetry with fit/test; the checkpoint decides")
-    ap.add_argument("--format", default="exported_program", choices=FORMATS)
-    ap.add_argument("--out", required=True)
-    args = ap.parse_args(argv)
-    ckpt = Path(args.ckpt_path)
+def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
+    """The module of a ``coirl fit`` checkpoint (no weight download) and its data image size (W, H)."""
+    ckpt = Path(path)
     if not ckpt.is_file():
         raise FileNotFoundError(f"--ckpt_path {ckpt}: no such checkpoint")
     state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
@@ -154,6 +136,17 @@ def export_main(argv: list[str]) -> None:
     if "image_size" not in data:
         raise ValueError(f"--ckpt_path {ckpt}: no data.image_size in the checkpoint (not written by coirl fit)")
     module = CoIRLModule.load_from_checkpoint(str(ckpt), map_location="cpu", backbone_weights=None)
-    path = export_planner(module, tuple(int(x) for x in data["image_size"]), args.out, args.format)
-    print(f"deployed planner ({module.hparams.deploy_actor} actor, inputs {', '.join(DeployedPlanner(module).inputs)}) "
-          f"written to {path}")
+    return module, (int(data["image_size"][0]), int(data["image_size"][1]))
+
+
+def export_main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser(prog="coirl export", description="write the deployed planner alone")
+    ap.add_argument("--ckpt_path", required=True, help="a checkpoint written by coirl fit")
+    ap.add_argument("--config", default=None, help="accepted for symmetry with fit/test; the checkpoint decides")
+    ap.add_argument("--format", default="exported_program", choices=FORMATS)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    module, image_size = load_checkpoint(args.ckpt_path)
+    planner = DeployedPlanner(module)
+    path = export_planner(module, image_size, args.out, args.format)
+    print(f"deployed planner ({planner.deploy_actor} actor, inputs {', '.join(planner.inputs)}) written to {path}")

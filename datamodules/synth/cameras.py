@@ -238,17 +238,14 @@ class Renderer:
         return out
 
     @staticmethod
-    def _draw_boxes(img, cam: Camera, ego_xy, ego_yaw: float, boxes: list[dict],
-                    corners: np.ndarray | None = None) -> None:
+    def _draw_boxes(img, cam: Camera, ego_xy, ego_yaw: float, boxes: list[dict], corners: np.ndarray | None) -> None:
         """Shaded cuboids, farthest first; only camera-facing faces are filled.
-        ``corners [B, 8, 3]``: the boxes' :func:`cuboid_corners` (computed here when None)."""
+        ``corners [B, 8, 3]``: the boxes' :func:`cuboid_corners`, computed once per frame."""
         if not boxes:
             return
         c, s = math.cos(ego_yaw), math.sin(ego_yaw)
         cam_g = np.array([ego_xy[0] + c * cam.t[0] - s * cam.t[1], ego_xy[1] + s * cam.t[0] + c * cam.t[1],
                           cam.t[2]])
-        if corners is None:
-            corners = np.stack([cuboid_corners(b) for b in boxes])  # [B, 8, 3]
         Rge = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
         pe = (corners - np.array([ego_xy[0], ego_xy[1], 0.0])) @ Rge.T
         pc = (pe - cam.t) @ cam.R  # [B, 8, 3] camera frame
