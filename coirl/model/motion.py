@@ -17,9 +17,13 @@ compares the two frames explicitly, as visual odometry does, with no learned par
    difference of the grey levels (the mean of the normalised channels); ``clip`` bounds what an
    agent moving with the ego can add.
 
-On the demo world (v3, 192 x 112 images, 378 validation pairs) the hard argmin's forward distance
-is within 0.5 m of the truth for 89 % of the pairs (median error 0.11 m; 7 % are off by > 2 m,
-mostly agents moving with the ego); the actors read the whole cost volume, not only the argmin.
+On the demo world (v3, 192 x 112 images) the hard argmin's forward distance is within 0.5 m of
+the truth for 99.7 % of the 392 validation pairs (median error 0.07 m, none off by > 2 m) and for
+97.6 % of the 1 092 training pairs (1.9 % off by > 2 m). Two defaults matter: the window's
+half-width ``x_range`` of 6 m keeps to the ego's road (wider, the roadside grass has little
+texture and the neighbouring lanes' cars move with the ego), and ``clip`` 0.3 bounds what a
+uniform moving surface (a car's side) can add. The v3 measurement of the earlier defaults (x
++-12 m, clip 1.0): 89 % within 0.5 m, 7 % off by > 2 m on validation, 88 % / 7.5 % on training.
 On world v2, whose ground had only a 0.2 m grain, 54 % were within 0.5 m.
 
 ``forward(img [B, V, 3, H, W], img_past [B, V, 3, H, W], lidar2img [B, V, 4, 4]) ->
@@ -88,14 +92,14 @@ class GroundMotion(nn.Module):
 
     def __init__(
         self,
-        x_range: tuple[float, float] = (-12.0, 12.0),
+        x_range: tuple[float, float] = (-6.0, 6.0),
         y_range: tuple[float, float] = (-12.0, 12.0),
         res_x: float = 0.5,
         res_y: float = 0.25,
         max_shift: float = 10.0,
         yaws: tuple[float, ...] = (-0.2, -0.1, 0.0, 0.1, 0.2),
         ground_z: float = -1.84,
-        clip: float = 1.0,
+        clip: float = 0.3,
     ) -> None:
         super().__init__()
         if max_shift <= 0 or res_x <= 0 or res_y <= 0 or not yaws:
