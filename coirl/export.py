@@ -127,7 +127,8 @@ def load_exported(path: str | Path) -> torch.nn.Module:
 
 
 def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
-    """The module of a ``coirl fit`` checkpoint (no weight download) and its data image size (W, H)."""
+    """The module of a ``coirl fit`` checkpoint (no weight download) and the size (W, H) of the views
+    it was trained on: ``data.image_size`` less ``data.crop_top`` rows."""
     ckpt = Path(path)
     if not ckpt.is_file():
         raise FileNotFoundError(f"--ckpt_path {ckpt}: no such checkpoint")
@@ -136,7 +137,7 @@ def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
     if "image_size" not in data:
         raise ValueError(f"--ckpt_path {ckpt}: no data.image_size in the checkpoint (not written by coirl fit)")
     module = CoIRLModule.load_from_checkpoint(str(ckpt), map_location="cpu", backbone_weights=None)
-    return module, (int(data["image_size"][0]), int(data["image_size"][1]))
+    return module, (int(data["image_size"][0]), int(data["image_size"][1]) - int(data.get("crop_top", 0)))
 
 
 def export_main(argv: list[str]) -> None:

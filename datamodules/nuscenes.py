@@ -4,7 +4,11 @@ Images: each view is resized directly to ``image_size = (W, H)`` (default
 (640, 384), LAW's input tensor size for 1600 x 900 cameras; the aspect change
 is harmless because ``lidar2img`` is rescaled per axis: rows 0 and 1 are
 multiplied by ``W / w`` and ``H / h`` of that camera's original size), then
-normalised with ``normalize_mean/std`` (ImageNet, 0-1 scale).
+normalised with ``normalize_mean/std`` (ImageNet, 0-1 scale). ``crop_top`` then drops
+that many rows from the top of every resized view (the sky of a forward-looking camera:
+no backbone cost for rows with nothing to plan from); ``lidar2img`` follows, its row 1
+less ``crop_top`` times row 2, so every pixel keeps its ray. The batch's views are
+``[H - crop_top, W]``.
 
 Image cache (``image_cache=True``): resized uint8 views live in one file
 ``<cache>/images-chw-<W>x<H>.u8`` (a sparse numpy memmap created atomically by
@@ -219,9 +223,14 @@ class NuScenesDataset(Dataset):
     def __init__(self, cache: Cache, indices: np.ndarray, dataroot: str | Path,
                  image_size: tuple[int, int] = (640, 384), mean=IMAGENET_MEAN, std=IMAGENET_STD,
                  photometric: PhotometricDistortion | None = None, grid_mask: GridMask | None = None,
-                 num_past_frames: int = 0, max_agents: int | None = None, image_store: ImageStore | None = None):
+                 num_past_frames: int = 0, max_agents: int | None = None, image_store: ImageStore | None = None,
+                 crop_top: int = 0):
         self.cache, self.indices, self.dataroot = cache, np.asarray(indices, np.int64), Path(dataroot)
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        if not 0 <= int(crop_top) < self.image_size[1]:
+            raise DataError(f"--data.crop_top must be in [0, {self.image_size[1]}) for image_size "
+                            f"{list(self.image_size)}, got {crop_top}")
+        self.crop_top = int(crop_top)
         mean = torch.tensor(mean, dtype=torch.float64).view(1, 3, 1, 1)
         std = torch.tensor(std, dtype=torch.float64).view(1, 3, 1, 1)
         self.scale, self.shift = (1.0 / (255.0 * std)).float(), (mean / std).float()
@@ -233,7 +242,9 @@ class NuScenesDataset(Dataset):
         scale = np.ones((len(cache), V, 4), np.float64)
         scale[:, :, 0] = w / a["img_size"][:, :, 0]
         scale[:, :, 1] = h / a["img_size"][:, :, 1]
-        self.lidar2img = (scale[..., None] * a["lidar2img"]).astype(np.float32)  # [N, V, 4, 4]
+        l2i = scale[..., None] * a["lidar2img"]  # [N, V, 4, 4], float64
+        l2i[:, :, 1] -= self.crop_top * l2i[:, :, 2]  # v' = v - crop_top
+        self.lidar2img = l2i.astype(np.float32)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -248,7 +259,7 @@ class NuScenesDataset(Dataset):
     def images(self, i: int, switches: torch.Tensor | None = None) -> torch.Tensor:
         """``[V, 3, H, W]`` float32 normalised views of cache sample ``i``; with ``switches``
         (``[7]`` bool of :meth:`PhotometricDistortion.draw_switches`) photometrically distorted."""
-        x = torch.from_numpy(self._views_u8(i)).float()  # a copy: the cached pixels stay untouched
+        x = torch.from_numpy(self._views_u8(i)[:, :, self.crop_top:]).float()  # a copy: the cached pixels stay untouched
         if self.photometric is not None and switches is not None:
             x = self.photometric(x, switches)
         return x.mul_(self.scale).sub_(self.shift)  # (x / 255 - mean) / std, contiguous and in place
@@ -429,6 +440,8 @@ class NuScenesDataModule(L.LightningDataModule):
             equals or starts with an entry (``["singapore"]``, ``["boston-seaport"]``).
         token_file, val_token_file: restrict test / val to the listed sample tokens.
         image_size: ``(W, H)`` of the resized views.
+        crop_top: rows dropped from the top of each resized view (the sky), ``lidar2img``
+            adjusted; the batch's views are ``H - crop_top`` high. 0 (default): none.
         normalize_mean, normalize_std: per-channel, 0-1 scale.
         augment: train-time augmentation of the train split (never val / test / holdout):
             the two below. False (default): none, whatever they say.
@@ -466,11 +479,15 @@ class NuScenesDataModule(L.LightningDataModule):
                  num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
                  synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
                  image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
-                 holdout_scenes: int = 0, train_slice_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None):
+                 holdout_scenes: int = 0, train_slice_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None,
+                 crop_top: int = 0):
         super().__init__()
         self.save_hyperparameters()
         if len(image_size) != 2 or min(image_size) < 1:
             raise DataError(f"--data.image_size must be (W, H) positive, got {image_size}")
+        if not 0 <= crop_top < image_size[1]:
+            raise DataError(f"--data.crop_top must be in [0, {image_size[1]}) for --data.image_size "
+                            f"{list(image_size)}, got {crop_top}")
         if num_past_frames < 0:
             raise DataError(f"--data.num_past_frames must be >= 0, got {num_past_frames}")
         if max_agents is not None and max_agents < 1:
@@ -570,7 +587,7 @@ class NuScenesDataModule(L.LightningDataModule):
                 photometric=PhotometricDistortion() if augment and hp.photometric_distortion else None,
                 grid_mask=GridMask(hp.grid_mask_prob) if augment and hp.grid_mask_prob > 0 else None,
                 num_past_frames=hp.num_past_frames, max_agents=hp.max_agents,
-                image_store=self._image_store(cache.path))
+                image_store=self._image_store(cache.path), crop_top=hp.crop_top)
         return self._datasets[which]
 
     def train_dataset(self) -> NuScenesDataset:

@@ -160,6 +160,23 @@ def test_lidar2img_projects_known_point_after_resize(root):
     assert abs(float(p[2]) - 7.5) < 1e-4
 
 
+def test_crop_top_drops_sky_rows_and_keeps_every_pixel_ray(root):
+    """``crop_top`` rows leave the top of each view; ``lidar2img`` moves the same point up by as
+    many rows, and the kept pixels are the uncropped view's lower rows, byte for byte."""
+    full = make_dm(root).train_dataset()[0]
+    crop = make_dm(root, crop_top=20).train_dataset()[0]
+    assert crop["img"].shape == (6, 3, SIZE[1] - 20, SIZE[0])
+    assert torch.equal(crop["img"], full["img"][:, :, 20:]) and torch.equal(crop["img_prev"], full["img_prev"][:, :, 20:])
+    pt = torch.tensor([[0.0, 10.0, 0.0, 1.0], [3.0, 25.0, -1.5, 1.0]], dtype=torch.float64)
+    for m_full, m_crop in zip(full["lidar2img"].double(), crop["lidar2img"].double()):
+        p, q = pt @ m_full.T, pt @ m_crop.T
+        assert torch.allclose(q[:, 0] / q[:, 2], p[:, 0] / p[:, 2], atol=1e-4)
+        assert torch.allclose(q[:, 1] / q[:, 2], p[:, 1] / p[:, 2] - 20.0, atol=1e-4)
+        assert torch.allclose(q[:, 2], p[:, 2])
+    with pytest.raises(DataError, match="--data.crop_top"):
+        make_dm(root, crop_top=SIZE[1])
+
+
 def test_mean_trajectory_per_command_and_loader_order(root):
     dm = make_dm(root, batch_size=3)
     mean = dm.mean_trajectory_per_command()
