@@ -812,9 +812,11 @@ class CoIRLModule(pl.LightningModule):
             rl_side += list(self.q_fuse.parameters())
         rl_lr = hp.rl_lr if hp.rl_lr is not None else hp.lr
         groups = [{"params": backbone, "lr": hp.lr * hp.backbone_lr_mult}, {"params": il_side, "lr": hp.lr}]
-        opts = [torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay)]
+        # foreach: one multi-tensor update per group, not one per parameter (CPU defaults to the
+        # per-parameter loop; measured on the demo step: optimiser 0.091 -> 0.061 s)
+        opts = [torch.optim.AdamW(groups, lr=hp.lr, weight_decay=hp.weight_decay, foreach=True)]
         if rl_side:
-            opts.append(torch.optim.AdamW(rl_side, lr=rl_lr, weight_decay=hp.weight_decay))
+            opts.append(torch.optim.AdamW(rl_side, lr=rl_lr, weight_decay=hp.weight_decay, foreach=True))
         total = self._total_steps()
         fn = lambda step: warmup_cosine(step, total, hp.warmup_steps, hp.warmup_ratio, hp.min_lr_ratio)  # noqa: E731
         scheds = [{"scheduler": torch.optim.lr_scheduler.LambdaLR(o, fn), "interval": "step"} for o in opts]
