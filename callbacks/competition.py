@@ -52,7 +52,8 @@ the mean per-sample score, what the accumulation gives for the same per-sample
 score), so ``min_gap`` and ``max_gap`` keep their meaning.
 
 Only the modules named in ``modules`` are exchanged (the release's set by
-default). The decision depends only on all-reduced scores and the arithmetic is
+default, plus :data:`INPUT_EMBEDDINGS` when the actors have them). The decision depends
+only on all-reduced scores and the arithmetic is
 deterministic, so under DDP the weights stay bit-identical on every rank.
 """
 
@@ -81,6 +82,15 @@ RELEASE_MODULES: tuple[str, ...] = (
     "waypoint_decoder",
     "planning_head",
 )
+# Ours, not the release's (whose actors read the cameras only): the actor's embedding of its
+# extra per-sample input (``ego_embed``: ego status and/or the camera motion of model.motion),
+# added to the waypoint queries. With the default set it is exchanged with them: exchanging the
+# waypoint decoder and planning head without it pairs the winner's decoder with the loser's
+# embedding of the motion. Measured on the demo (seed 0): the RL actor replaced the IL actor's
+# exchanged modules at iteration 500, and at 600 the IL actor was 0.20 m worse than the RL actor
+# on validation (2.297 against 2.097 m); giving it the RL actor's ego_embed closed about half
+# of the gap at once.
+INPUT_EMBEDDINGS: tuple[str, ...] = ("ego_embed",)
 KEEP, MERGE, REPLACE = "keep", "merge", "replace"
 COLLISION_PROTOCOLS: tuple[str, ...] = ("raster", "exact")
 
@@ -165,6 +175,7 @@ class Competition(pl.Callback):
         self.gap_scale = 1.0 if gap_scale is None else float(gap_scale)
         self.p = p
         self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
+        self._default_modules = modules is None
         self.score = score
         self.score_on = score_on
         self.collision_protocol = collision_protocol
@@ -180,6 +191,11 @@ class Competition(pl.Callback):
             raise ValueError(
                 f"Competition needs an IL and an RL actor; strategy {pl_module.hparams.get('strategy')!r} has {list(actors)}"
             )
+        if self._default_modules:
+            for name in INPUT_EMBEDDINGS:
+                present = [getattr(actors[k], name, None) is not None for k in ("il", "rl")]
+                if all(present) and name not in self.modules:
+                    self.modules.append(name)
         for name in self.modules:
             a, b = exchanged_tensors(actors["il"], name), exchanged_tensors(actors["rl"], name)
             if [t.shape for t in a] != [t.shape for t in b]:

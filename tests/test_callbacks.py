@@ -78,6 +78,30 @@ def test_competition_branches_exact_weights(s_il, s_rl, action, winner):
     assert (last["score_il"], last["score_rl"], last["action"], last["winner"]) == (s_il, s_rl, action, winner)
 
 
+def test_competition_exchanges_the_motion_embedding_with_the_waypoint_queries():
+    """Actors with an ego / camera-motion embedding (``ego_embed``, added to the waypoint
+    queries): the default set exchanges it too, an explicit ``modules`` list is kept as given."""
+    torch.manual_seed(0)
+    m = FakeModule()
+    m.actors = nn.ModuleDict({n: Actor(**SMALL, ego_status_dims=7) for n in ("il", "rl")})
+    comp = Competition(every_n_steps=1, min_gap=1.0, max_gap=10.0)
+    comp.setup(None, m, "fit")
+    assert comp.modules == [*RELEASE_MODULES, "ego_embed"]
+    comp.setup(None, m, "fit")  # a second setup (fit then test) does not add it twice
+    assert comp.modules.count("ego_embed") == 1
+    rl_embed = _snapshot(m.actors["rl"].ego_embed)
+    comp.acc = {"il": 0.0, "rl": 20.0}
+    assert comp.compare(None, m) == ("replace", "rl")
+    for k, v in m.actors["il"].ego_embed.state_dict().items():
+        assert torch.equal(v, rl_embed[k]), k
+    explicit = Competition(modules=list(RELEASE_MODULES))
+    explicit.setup(None, m, "fit")
+    assert explicit.modules == list(RELEASE_MODULES)
+    plain = Competition()
+    plain.setup(None, FakeModule(), "fit")  # camera-only actors (the paper's): the release's set
+    assert plain.modules == list(RELEASE_MODULES)
+
+
 def test_decide_thresholds_are_inclusive():
     assert decide(2.0, 1.0, 1.0, 10.0) == ("keep", None)
     assert decide(11.0, 1.0, 1.0, 10.0) == ("replace", "il")
