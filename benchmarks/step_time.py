@@ -11,15 +11,19 @@ On CPU the paper config runs at a reduced image size (--paper-image WxH,
 default 320x192): stated in the output. Last line: ``step_time_ratio_<last size>: <value>``.
 
 With ``demo`` in ``--sizes`` it also measures the training throughput (samples/s, data
-loading excluded) of configs/demo.yaml as it is today against candidate faster settings
-(issue 14): a sky crop (image height ``--crop-height``; speed only, the batch's cameras are
-not cropped), ``channels_last``, one intra-op thread, twice the batch, and ``torch.compile``
-of the encoder with ``--compile``. The settings' steps are interleaved round by round, so
-load from other processes hits all of them; medians are reported. Each step's CPU time is
-reported too: for a 1-thread setting it is the step's time on an idle core whatever the
-load, so those columns compare the sizes without the load's noise. Then a CPU-time profile
-(backbone, latent decoders, world model, critics, the rest of the forward, backward,
-optimiser) of today's step, today's at 1 thread and the best 1-thread setting.
+loading excluded) of issue 14's baseline, the demo step as it stood at commit 2dfa980
+(``old``: 192 x 112 views, small_cnn [16, 32, 64, 96], per-parameter AdamW, GroundMotion
+window x +-12 m and clip 1.0), against configs/demo.yaml as it is today (``today``: its
+``data.crop_top`` applied to the views' height) and candidates that change one thing of
+today's: another image height (``--crop-height``; speed only), ``channels_last``, one
+intra-op thread, twice the batch, and ``torch.compile`` of the encoder with ``--compile``.
+All are built and run in one process, their steps interleaved round by round, so load from
+other processes hits all of them; medians are reported, with ``x old`` and ``x today``.
+Each step's CPU time is reported too: for a 1-thread setting it is the step's time on an
+idle core whatever the load, so those columns compare the sizes without the load's noise.
+Then a CPU-time profile (backbone, latent decoders, world model, critics, the rest of the
+forward, backward, optimiser) of the old step, today's, today's at 1 thread and the best
+1-thread setting. ``demo_speedup_today_vs_old`` is the issue's figure.
 """
 
 from __future__ import annotations
@@ -137,9 +141,18 @@ def demo_config(path: Path = DEMO_CONFIG) -> tuple[dict, dict]:
     return model, data
 
 
+# The demo's step as it stood when issue 14's throughput target was set (commit 2dfa980): the
+# speed baseline "old" of the throughput table, built in the same run as today's config.
+OLD_DEMO = {"crop_top": 0, "model": {"small_cnn_channels": [16, 32, 64, 96]}, "foreach": False,
+            "motion": {"x_range": (-12.0, 12.0), "clip": 1.0}}
+
+
 @dataclass(frozen=True)
 class Setting:
-    """One way of running the demo's training step. ``image`` (W, H); ``threads`` None: torch's default."""
+    """One way of running the demo's training step. ``image`` (W, H) of the batch's views (after
+    any crop); ``threads`` None: torch's default; ``model`` overrides of the model kwargs;
+    ``foreach`` AdamW's multi-tensor update (None: as configured); ``motion`` GroundMotion kwargs
+    (None: the module's own)."""
 
     name: str
     image: tuple[int, int]
@@ -147,27 +160,34 @@ class Setting:
     threads: int | None = None
     channels_last: bool = False
     compile: bool = False
+    model: tuple = ()
+    foreach: bool | None = None
+    motion: tuple | None = None
 
 
 def demo_settings(data: dict, compile_: bool, crop_height: int = 80) -> list[Setting]:
-    """Today's demo (configs/demo.yaml, torch's default threads) first, then candidates that
-    change one thing each, at the default and at one intra-op thread, then the combination."""
+    """The old demo step (:data:`OLD_DEMO`) and today's (configs/demo.yaml, torch's default
+    threads) first, then candidates that change one thing each of today's, at the default and
+    at one intra-op thread."""
     w, h = data["image_size"]
     b = data["batch_size"]
+    today = (w, h - int(data.get("crop_top", 0)))
     if not 0 < crop_height <= h:
         raise ValueError(f"--crop-height {crop_height}: expected 1..{h} (the demo image height)")
-    crop = (w, crop_height)  # 112 -> 80: the top 32 rows (sky) dropped
-    out = [Setting("today", (w, h), b), Setting("1 thread", (w, h), b, threads=1)]
+    old = Setting("old (demo at 2dfa980)", (w, h - OLD_DEMO["crop_top"]), b, model=tuple(OLD_DEMO["model"].items()),
+                  foreach=OLD_DEMO["foreach"], motion=tuple(OLD_DEMO["motion"].items()))
+    old_1 = Setting("old, 1 thread", old.image, b, threads=1, model=old.model, foreach=old.foreach, motion=old.motion)
+    out = [old, Setting("today", today, b), Setting("1 thread", today, b, threads=1), old_1]
     for threads_ in (None, 1):
         pre = "" if threads_ is None else "1 thread + "
+        if today[1] != crop_height:
+            out.append(Setting(f"{pre}image {w}x{crop_height}", (w, crop_height), b, threads=threads_))
         out += [
-            Setting(f"{pre}sky crop {crop[0]}x{crop[1]}", crop, b, threads=threads_),
-            Setting(f"{pre}channels_last", (w, h), b, threads=threads_, channels_last=True),
-            Setting(f"{pre}batch {2 * b}", (w, h), 2 * b, threads=threads_),
+            Setting(f"{pre}channels_last", today, b, threads=threads_, channels_last=True),
+            Setting(f"{pre}batch {2 * b}", today, 2 * b, threads=threads_),
         ]
-    out.append(Setting("1 thread + crop + channels_last", crop, b, threads=1, channels_last=True))
     if compile_:
-        out.append(Setting("1 thread + crop + c_last + compile", crop, b, threads=1, channels_last=True, compile=True))
+        out.append(Setting("1 thread + c_last + compile", today, b, threads=1, channels_last=True, compile=True))
     return out
 
 
@@ -229,8 +249,15 @@ class DemoRun:
     def __init__(self, setting: Setting, model_kw: dict, past: int) -> None:
         torch.manual_seed(0)
         self.s = setting
-        self.m = CoIRLModule(**model_kw).to(DEVICE)
+        self.m = CoIRLModule(**{**model_kw, **dict(setting.model)}).to(DEVICE)
+        if setting.motion is not None and self.m.motion is not None:
+            from coirl.model.motion import GroundMotion
+            self.m.motion = GroundMotion(**dict(setting.motion)).to(DEVICE)
         self.opts, _ = self.m.configure_optimizers()
+        if setting.foreach is not None:
+            for o in self.opts:
+                for g in o.param_groups:
+                    g["foreach"] = setting.foreach
         w, h = setting.image
         self.batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v
                       for k, v in make_batch(B=setting.batch, A=16, H=h, W=w, past=past).items()}
@@ -317,25 +344,29 @@ def throughput(rounds: int, compile_: bool = False, crop_height: int = 80) -> di
           f"(other processes share the cores: compare within this run only)")
     rate = {r.s.name: r.s.batch / statistics.median(times[r.s.name]) for r in runs}
     per_cpu = {r.s.name: r.s.batch / statistics.median(cpus[r.s.name]) for r in runs}
-    base, base_cpu = rate[settings[0].name], per_cpu[settings[1].name]
-    print(f"    {'setting':<34} {'image':>7} {'batch':>5} {'median ms':>10} {'samples/s':>10} {'x today':>8}"
+    old, base, base_cpu = rate[settings[0].name], rate[settings[1].name], per_cpu[settings[2].name]
+    print(f"    {'setting':<34} {'image':>7} {'batch':>5} {'median ms':>10} {'samples/s':>10} {'x old':>6} {'x today':>8}"
           f" {'CPU ms':>8} {'samples/CPU-s':>14} {'x 1 thread':>10}")
     for r in runs:
         n = r.s.name
         print(f"    {n:<34} {r.s.image[0]:>3}x{r.s.image[1]:<3} {r.s.batch:>5} {statistics.median(times[n]) * 1e3:>10.1f} "
-              f"{rate[n]:>10.2f} {rate[n] / base:>8.2f} {statistics.median(cpus[n]) * 1e3:>8.1f} "
+              f"{rate[n]:>10.2f} {rate[n] / old:>6.2f} {rate[n] / base:>8.2f} {statistics.median(cpus[n]) * 1e3:>8.1f} "
               f"{per_cpu[n]:>14.2f} {per_cpu[n] / base_cpu:>10.2f}")
     print("    (samples/CPU-s of a 1-thread setting is its rate on an idle core, whatever the load; "
           "x 1 thread compares it with today's sizes at 1 thread)")
     best = max(runs, key=lambda r: rate[r.s.name])
     best_cpu = max(runs, key=lambda r: per_cpu[r.s.name] if r.s.threads == 1 else 0.0)
-    for r in dict.fromkeys([runs[0], runs[1], best_cpu]):
+    for r in dict.fromkeys([runs[0], runs[1], runs[2], best_cpu]):
         prof = r.profile()
         total = sum(prof.values())
         print(f"[demo throughput] CPU profile of one step, {r.s.name} ({total * 1e3:.1f} CPU ms, data excluded):")
         for k, v in prof.items():
             print(f"    {k:<54} {v * 1e3:8.1f} ms  {100 * v / total:5.1f}%")
+    print(f"demo_samples_per_s_old: {old:.2f}")
     print(f"demo_samples_per_s_today: {base:.2f}")
+    print(f"demo_speedup_today_vs_old: {base / old:.2f}")
+    print(f"demo_speedup_today_vs_old_per_cpu_s_1_thread: {per_cpu[settings[2].name] / per_cpu[settings[3].name]:.2f} "
+          f"(1-thread settings: CPU time, independent of the load)")
     print(f"demo_samples_per_s_best: {rate[best.s.name]:.2f} ({best.s.name})")
     print(f"demo_samples_per_cpu_s_best_1_thread: {per_cpu[best_cpu.s.name]:.2f} ({best_cpu.s.name}; "
           f"today's sizes at 1 thread: {base_cpu:.2f})")
