@@ -7,6 +7,8 @@
   config), so one ablation file is one paper row.
 * ``coirl data synth|prepare|longtail``: the data tools.
 * ``coirl experiments --plan PLAN --out DIR``: seeds x configs -> results JSON, Markdown, plots.
+* ``coirl export`` (the deployed planner alone) and ``coirl sim`` (closed-loop evaluation in the
+  synthetic world, :mod:`coirl.sim`).
 
 Errors the user can fix (unknown key, missing file, empty dataroot) print one
 line ``coirl: error: ...`` and exit 2; ``COIRL_DEBUG=1`` shows the traceback.
@@ -302,6 +304,11 @@ def run(argv: list[str] | None = None):
             from coirl.export import export_main
 
             export_main(argv[1:])
+            return None
+        if argv and argv[0] == "sim":
+            from coirl.sim.cli import sim_main
+
+            sim_main(argv[1:])
             return None
         return _lightning_cli(expand_configs(argv))
     except Exception as err:  # noqa: BLE001 - turned into one line below

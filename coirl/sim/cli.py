@@ -1,0 +1,283 @@
+"""``coirl sim``: the deployed planner (or a baseline) in closed loop in the synthetic world.
+
+    coirl sim --config configs/demo.yaml --ckpt_path runs/demo/version_0/checkpoints/last.ckpt \\
+        [--scenes val|all|scene-0004,scene-0010] [--agents log|reactive] [--out DIR] \\
+        [--planner model|expert|expert_tracked|cv|mean] [--data.dataroot DIR] [--no-gif]
+
+The dataroot is the config's ``data.dataroot``; the views are built with the config's data
+settings, which must be the checkpoint's (``image_size``, ``crop_top``, ``num_past_frames``,
+``normalize_mean/std``). Writes ``<out>/<scene>.json`` per scene, ``<out>/summary.json`` and
+``<out>/<scene>.gif``; prints the table and the cost per tick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coirl.cli import UserError, config_bases
+from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
+from coirl.sim.metrics import COMFORT, summarise, scene_metrics
+from coirl.sim.planners import PLANNERS, Planner, cv_planner, expert_planner, mean_planner, model_planner
+
+VIEW_KEYS = ("image_size", "crop_top", "num_past_frames", "normalize_mean", "normalize_std")
+COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS", "Col", "ColAF", "Prog_m")
+METRIC_OF = {"NC": "nc", "DAC": "dac", "EP": "ep", "TTC": "ttc", "C": "comfort", "PDMS": "pdms", "Col": "collisions",
+             "ColAF": "at_fault_collisions", "Prog_m": "progress_m"}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises :class:`UserError` (one ``coirl: error:`` line) instead of printing usage."""
+
+    def error(self, message: str):  # noqa: D102
+        raise UserError(f"coirl sim: {message}")
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = _Parser(prog="coirl sim", description="closed-loop evaluation in the synthetic world")
+    ap.add_argument("--config", required=True, action="append", help="a coirl fit config (repeat to overlay)")
+    ap.add_argument("--ckpt_path", default=None, help="a checkpoint written by coirl fit (needed by --planner model)")
+    ap.add_argument("--scenes", default="val", help="a split (val, train, all) or scene names, comma separated")
+    ap.add_argument("--agents", default="log", choices=AGENT_MODES)
+    ap.add_argument("--planner", default="model", choices=PLANNERS)
+    ap.add_argument("--out", default=None, help="output folder (default runs/sim/<planner>-<agents>)")
+    ap.add_argument("--data.dataroot", dest="dataroot", default=None)
+    ap.add_argument("--data.version", dest="version", default=None)
+    ap.add_argument("--gif", default=True, action=argparse.BooleanOptionalAction, help="write a GIF per scene")
+    ap.add_argument("--num_threads", type=int, default=None, help="torch intra-op threads (1 on shared cores)")
+    ap.add_argument("--first_keyframe", type=int, default=FIRST_KEYFRAME, help=argparse.SUPPRESS)
+    return ap.parse_args(argv)
+
+
+def data_settings(configs: list[str], dataroot: str | None = None, version: str | None = None) -> dict:
+    """The ``data`` section of the configs (with their ``# base:`` chains), over the DataModule's defaults."""
+    from omegaconf import OmegaConf
+
+    from coirl.datamodules import NuScenesDataModule
+
+    files = [f for c in configs for f in config_bases(c)]
+    try:
+        cfg = OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.load(f) for f in files]), resolve=True)
+    except Exception as err:  # noqa: BLE001 - a YAML or interpolation error of the user's file
+        raise UserError(f"--config {configs[-1]}: {err}") from None
+    data = (cfg or {}).get("data") or {}
+    if isinstance(data, dict) and "init_args" in data:
+        data = data["init_args"] or {}
+    sig = inspect.signature(NuScenesDataModule.__init__)
+    out = {k: p.default for k, p in sig.parameters.items() if k != "self"}
+    unknown = set(data) - set(out)
+    if unknown:
+        raise UserError(f"--config: unknown data keys {sorted(unknown)}")
+    out.update(data)
+    if dataroot is not None:
+        out["dataroot"] = dataroot
+    if version is not None:
+        out["version"] = version
+    return out
+
+
+def _as_list(v) -> list:
+    return [float(x) for x in v] if isinstance(v, (list, tuple)) else [float(v)]
+
+
+def check_checkpoint(ckpt_data: dict, data: dict, world) -> list[str]:
+    """Refuse a checkpoint whose views or cameras differ from what the simulator will give it.
+
+    Returns notes (checks that could not be made). Raises :class:`UserError`: the config's view
+    settings differ from the checkpoint's, or the checkpoint's training world (when readable)
+    has another camera setup (size, intrinsics, mounting) than this world.
+    """
+    from coirl.sim.scenes import read_calibration
+
+    from coirl.datamodules import NuScenesDataModule
+
+    defaults = {k: p.default for k, p in inspect.signature(NuScenesDataModule.__init__).parameters.items()}
+    for k in VIEW_KEYS:  # a key the checkpoint lacks predates it: the DataModule's default then
+        a, b = ckpt_data.get(k, defaults.get(k)), data.get(k, defaults.get(k))
+        if a is not None and b is not None and _as_list(a) != _as_list(b):
+            raise UserError(f"--ckpt_path was trained on data.{k}={a}; the config gives {b}: the planner would see "
+                            f"other views than it was trained on (use the checkpoint's config)")
+    root, version = ckpt_data.get("dataroot"), ckpt_data.get("version", world.version)
+    if root is None:
+        return ["the checkpoint does not name its training dataroot: its camera setup was not checked"]
+    if Path(root).resolve() == world.dataroot.resolve():
+        return []
+    try:
+        theirs = read_calibration(root, version)
+    except Exception:  # noqa: BLE001 - any unreadable training world: say so, do not fail
+        return [f"the checkpoint's training world {root} is not readable here: its camera setup was not checked"]
+    diff = world.calib.differences(theirs)
+    if diff:
+        raise UserError(f"--ckpt_path was trained on {root}, whose cameras differ from {world.dataroot}'s "
+                        f"({'; '.join(diff)}, this world first): the planner would see other images than it was "
+                        "trained on")
+    return []
+
+
+def build_planner(args, data: dict, world) -> tuple[Planner, Inputs | None, str, list[str]]:
+    """(planner, view inputs for image planners, a description, notes)."""
+    from coirl.sim.batch import ViewSpec
+
+    notes: list[str] = []
+    module = None
+    if args.ckpt_path is not None:
+        from coirl.export import load_checkpoint
+
+        module, _ = load_checkpoint(args.ckpt_path)
+        module.eval()
+    if args.planner == "model":
+        if module is None:
+            raise UserError("--planner model needs --ckpt_path (a checkpoint written by coirl fit)")
+        state = torch.load(args.ckpt_path, map_location="cpu", weights_only=False)
+        notes += check_checkpoint(state.get("datamodule_hyper_parameters") or {}, data, world)
+        spec = ViewSpec(tuple(int(v) for v in data["image_size"]), int(data["crop_top"]),
+                        tuple(data["normalize_mean"]), tuple(data["normalize_std"]), int(data["num_past_frames"]))
+        if int(module.hparams.num_past_frames) != spec.num_past_frames:
+            raise UserError(f"--ckpt_path: model.num_past_frames={module.hparams.num_past_frames} but "
+                            f"data.num_past_frames={spec.num_past_frames}")
+        return (model_planner(module), Inputs(spec, world.calib),
+                f"model ({module.hparams.deploy_actor} actor, {Path(args.ckpt_path).name})", notes)
+    if args.planner in ("expert", "expert_tracked"):
+        return expert_planner(args.planner == "expert_tracked"), None, args.planner, notes
+    if args.planner == "cv":
+        return cv_planner(), None, "constant velocity", notes
+    table = module.mean_traj_table.detach().float() if module is not None else None
+    if table is None or not bool(table.abs().sum() > 0):
+        from coirl.datamodules import NuScenesDataModule
+
+        keys = set(inspect.signature(NuScenesDataModule.__init__).parameters) - {"self"}
+        dm = NuScenesDataModule(**{**{k: v for k, v in data.items() if k in keys}, "image_cache": False})
+        table = dm.mean_trajectory_per_command()
+    return mean_planner(table), None, "mean trajectory per command", notes
+
+
+def format_table(per_scene: dict[str, dict], summary: dict, title: str) -> str:
+    """Rows: scenes then their mean; columns: :data:`COLUMNS` (``coirl test``'s layout)."""
+    head = f"{'scene':<40}" + "".join(f"{c:>9}" for c in COLUMNS)
+    lines = [title, head, "-" * len(head)]
+    for name, m in per_scene.items():
+        lines.append(f"{name:<40}" + "".join(f"{m[METRIC_OF[c]]:>9.3f}" if c not in ("Col", "ColAF")
+                                               else f"{m[METRIC_OF[c]]:>9d}" for c in COLUMNS))
+    lines.append("-" * len(head))
+    tot = {"collisions": sum(m["collisions"] for m in per_scene.values()),
+           "at_fault_collisions": sum(m["at_fault_collisions"] for m in per_scene.values())}
+    row = {**summary, **tot}
+    lines.append(f"{'mean (' + str(summary['scenes']) + ' scenes; Col, Prog_m: totals)':<40}"
+                 + "".join(f"{row[METRIC_OF[c]]:>9.3f}" if c not in ("Col", "ColAF") else f"{row[METRIC_OF[c]]:>9d}"
+                           for c in COLUMNS))
+    lines.append(f"scenes with a collision: {summary['collision_rate'] * 100:.1f} % (at fault: "
+                 f"{summary['at_fault_collision_rate'] * 100:.1f} %); progress {summary['progress_m']:.1f} m of the "
+                 f"expert's {summary['expert_progress_m']:.1f} m")
+    lines.append("PDMS = NC x DAC x (5 EP + 5 TTC + 2 C) / 12 per scene (docs/closed_loop.md)")
+    return "\n".join(lines)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return round(float(x), 6)
+    if isinstance(x, (np.integer, int)) and not isinstance(x, bool):
+        return int(x)
+    return x
+
+
+def scene_record(run: SceneRun, metrics: dict) -> dict:
+    """The per-scene JSON: metrics, every tick's command and plan, the ego's 10 Hz states."""
+    sl = slice(run.t0, run.t_end + 1)
+    return _jsonable({
+        "scene": run.scene.name, "split": run.scene.split, "planner": run.planner, "agents": run.agents_mode,
+        "location": run.scene.plan.location, "route": run.scene.plan.route, "events": run.scene.events,
+        "metrics": metrics,
+        "ticks": [{"step": t, "time_s": t / 10, "cmd": cmd, "plan_global_lidar": pts} for t, cmd, pts in run.plans],
+        "ego": {"steps": list(range(run.t0, run.t_end + 1)), "fields": ["x", "y", "yaw", "v", "steer", "accel"],
+                "states": np.concatenate([run.ego[sl], run.accel[sl, None]], axis=1)},
+        "timing_s": run.timing, "ticks_run": run.ticks,
+    })
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    from coirl.datamodules.atomic import atomic_write_text
+
+    atomic_write_text(str(path), json.dumps(obj, indent=1))
+
+
+def sim_main(argv: list[str]) -> dict:
+    """Run ``coirl sim``; returns the summary dict."""
+    args = parse_args(argv)
+    if args.num_threads is not None:
+        if args.num_threads < 1:
+            raise UserError(f"--num_threads must be >= 1, got {args.num_threads}")
+        torch.set_num_threads(args.num_threads)
+    from coirl.sim.scenes import load_scene, open_world, select_scenes
+
+    data = data_settings(args.config, args.dataroot, args.version)
+    world = open_world(data["dataroot"], data["version"])
+    names = select_scenes(world, args.scenes)
+    planner, inputs, desc, notes = build_planner(args, data, world)
+    for n in notes:
+        print(f"coirl sim: note: {n}", file=sys.stderr)
+    out = Path(args.out or f"runs/sim/{planner.name}-{args.agents}")
+    out.mkdir(parents=True, exist_ok=True)
+    per_scene: dict[str, dict] = {}
+    timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0, "setup": 0.0,
+              "metrics": 0.0, "gif": 0.0}
+    ticks = 0
+    t_start = time.perf_counter()
+    for i, name in enumerate(names):
+        c0 = time.perf_counter()
+        scene = load_scene(world, name)
+        sr = None
+        if planner.needs_images or args.gif:
+            from coirl.datamodules.schema import CAMERAS
+            from coirl.sim.render import scene_renderer
+
+            sr = scene_renderer(scene, CAMERAS if planner.needs_images else ("CAM_FRONT",))
+        timing["setup"] += time.perf_counter() - c0
+        run = run_scene(scene, planner, args.agents, inputs, keep_front=args.gif, renderer=sr,
+                        first_keyframe=args.first_keyframe)
+        c1 = time.perf_counter()
+        m = scene_metrics(run)
+        c2 = time.perf_counter()
+        per_scene[name] = m
+        _write_json(out / f"{name}.json", scene_record(run, m))
+        if args.gif:
+            from coirl.sim.gif import write_gif
+
+            write_gif(run, sr, out / f"{name}.gif")
+        c3 = time.perf_counter()
+        for k, v in run.timing.items():
+            timing[k] += v
+        timing["metrics"] += c2 - c1
+        timing["gif"] += c3 - c2
+        ticks += run.ticks
+        print(f"coirl sim: {name} ({i + 1}/{len(names)}): PDMS {m['pdms']:.3f}, {m['collisions']} collision(s), "
+              f"progress {m['ep']:.2f} ({time.perf_counter() - c0:.1f} s)", file=sys.stderr, flush=True)
+    total = time.perf_counter() - t_start
+    summary = summarise(per_scene)
+    title = (f"closed loop: planner {desc}, agents {args.agents}, {len(names)} scene(s) of {world.dataroot} "
+             f"from keyframe {args.first_keyframe} ({ticks} ticks of 0.5 s)")
+    print(format_table(per_scene, summary, title))
+    per_tick = {k: timing[k] / max(ticks, 1) for k in ("render", "batch", "planner", "tracker", "agents")}
+    print("per tick: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in per_tick.items())
+          + f"; per scene: setup {timing['setup'] / len(names):.2f} s, metrics {timing['metrics'] / len(names):.2f} s, "
+          f"gif {timing['gif'] / len(names):.2f} s; total {total:.1f} s")
+    doc = {"planner": planner.name, "description": desc, "agents": args.agents, "dataroot": str(world.dataroot),
+           "scenes": names, "first_keyframe": args.first_keyframe, "summary": summary,
+           "per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "collision_events"} for k, v in per_scene.items()},
+           "timing_per_tick_s": per_tick, "timing_total_s": total, "ticks": ticks, "comfort_bounds": COMFORT,
+           "checkpoint": args.ckpt_path, "notes": notes}
+    _write_json(out / "summary.json", _jsonable(doc))
+    print(f"closed-loop results written to {out}/ (summary.json, one JSON{' and GIF' if args.gif else ''} per scene)")
+    return summary

@@ -1,0 +1,201 @@
+"""The closed loop of one scene: every 0.5 s render, build the batch, plan, track for 5 x 0.1 s.
+
+Start: keyframe :data:`FIRST_KEYFRAME` (= ``N_HISTORY``, 1 s in), on the expert's logged state
+(pose, speed, the route's curvature as the wheel angle); the keyframes before it are the ego's
+history (its past camera frames rendered at the logged poses). So every planner starts with
+the two past displacements the dataset gives a keyframe that far into its scene. End: the
+scene's last keyframe (the agents' logs end there).
+
+Per tick at step ``t`` (keyframe ``k``):
+
+1. the command: the route point the expert reaches 3 s later (``N_FUTURE`` keyframes, clamped
+   at the scene end), measured along the route from the ego's projection onto it, in the ego's
+   lidar frame, through the dataset's +-2 m rule (:func:`route_target`);
+2. the history: the ego's own closed-loop lidar positions at keyframes ``k - 2``, ``k - 1``;
+3. for image planners: the six cameras rendered at the ego's pose with the agents of step ``t``,
+   the past frames those of the ego's previous ticks (:mod:`.render`, :mod:`.batch`);
+4. the plan, then :func:`coirl.sim.tracker.track` (or the expert's log for ``expert``);
+5. reactive agents re-plan against the ego's constant-velocity prediction (:mod:`.agents`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
+from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET, LIDAR_TRANSLATION
+from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
+from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
+from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
+from coirl.sim.frames import centre_from_rear, global_to_lidar, lidar_xy, path_arclength, plan_to_global, rear_from_centre
+from coirl.sim.planners import Planner
+from coirl.sim.render import SceneRenderer, render_views, scene_renderer
+from coirl.sim.scenes import Calibration, SimScene
+from coirl.sim.tracker import DT, Gains, Limits, track
+
+FIRST_KEYFRAME = N_HISTORY
+AGENT_MODES = ("log", "reactive")
+
+
+@dataclass
+class SceneRun:
+    """What one closed-loop run produced (all steps of the scene, 10 Hz, ``N`` steps).
+
+    ego ``[N, 5]`` rear-axle state ``x, y, yaw, v, steer`` (the logged expert before ``t0``);
+    accel ``[N]`` applied in the step ending there; plans: per tick ``(t, cmd, [n + 1, 2]``
+    global lidar positions ``)``; timing: seconds summed over the ticks per stage.
+    """
+
+    scene: SimScene
+    planner: str
+    agents_mode: str
+    t0: int
+    t_end: int
+    ego: np.ndarray
+    accel: np.ndarray
+    tracks: AgentTracks
+    plans: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
+    timing: dict[str, float] = field(default_factory=dict)
+    ticks: int = 0
+    front: list[np.ndarray] = field(default_factory=list)
+
+
+def expert_rear_state(scene: SimScene, t: int) -> np.ndarray:
+    """``[5]`` rear-axle state of the logged expert at step ``t`` (wheel angle from the route's curvature)."""
+    e = scene.expert
+    x, y = rear_from_centre(float(e.x[t]), float(e.y[t]), float(e.yaw[t]))
+    kappa = float(np.interp(e.s[t], scene.route.s, scene.route.kappa))
+    return np.array([x, y, float(e.yaw[t]), float(e.v[t]), math.atan(Limits().wheelbase * kappa)])
+
+
+def route_target(scene: SimScene, pose: np.ndarray, t: int) -> np.ndarray:
+    """The lidar-frame point ``[2]`` whose x decides the command at step ``t`` (module docstring, 1)."""
+    e, route = scene.expert, scene.route
+    t_last = (scene.keyframes - 1) * STEPS_PER_KEYFRAME
+    ahead = float(e.s[min(t + N_FUTURE * STEPS_PER_KEYFRAME, t_last)] - e.s[t])
+    cx, cy = centre_from_rear(*pose[:3])
+    s = float(path_arclength(route.xy, route.s, np.array([[cx, cy]]))[0]) + ahead
+    x, y, yaw = (float(v) for v in route.pose(s))
+    back = EGO_BOX_OFFSET - LIDAR_TRANSLATION[0]  # box centre -> lidar, along the heading
+    return global_to_lidar(np.array([[x - back * math.cos(yaw), y - back * math.sin(yaw)]]), tuple(pose[:3]))[0]
+
+
+def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) -> np.ndarray:
+    """The expert's logged lidar positions at ``t + 5k`` (k = 1..n) as per-step displacements
+    ``[n, 2]`` from the lidar at ``pose``; past the log's end the expert goes on along its route
+    at its last speed."""
+    e = scene.expert
+    steps = t + STEPS_PER_KEYFRAME * np.arange(1, n + 1)
+    last = e.n - 1
+    s = np.where(steps <= last, e.s[np.minimum(steps, last)], e.s[last] + e.v[last] * (steps - last) * DT)
+    cx, cy, yaw = scene.route.pose(s)
+    rx, ry = rear_from_centre(cx, cy, yaw)
+    pts = np.stack([lidar_xy(a, b, c) for a, b, c in zip(rx, ry, yaw)])
+    loc = np.concatenate([np.zeros((1, 2)), global_to_lidar(pts, tuple(pose[:3]))])
+    return np.diff(loc, axis=0)
+
+
+@dataclass
+class Inputs:
+    """What image planners need: the view settings and the world's calibration."""
+
+    spec: ViewSpec
+    calib: Calibration
+
+
+def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", inputs: Inputs | None = None,
+              limits: Limits = Limits(), gains: Gains = Gains(), first_keyframe: int = FIRST_KEYFRAME,
+              keep_front: bool = False, renderer: SceneRenderer | None = None) -> SceneRun:
+    """Drive ``planner`` through ``scene`` in closed loop (module docstring).
+
+    Args:
+        inputs: needed when ``planner.needs_images``.
+        keep_front: keep the front camera of every tick (for the GIF; rendered for it alone
+            when the planner needs no images).
+        renderer: a prebuilt :func:`scene_renderer` (else built here when needed).
+    """
+    if agents_mode not in AGENT_MODES:
+        raise ValueError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
+    if planner.needs_images and inputs is None:
+        raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
+    K, N = scene.keyframes, scene.n_steps
+    k0 = min(max(int(first_keyframe), 0), K - 2)
+    t0, t_end = k0 * STEPS_PER_KEYFRAME, (K - 1) * STEPS_PER_KEYFRAME
+    ego = np.full((N, 5), np.nan)
+    accel = np.zeros(N)
+    for t in range(t0 + 1):
+        ego[t] = expert_rear_state(scene, t)
+        accel[t] = (scene.expert.v[t] - scene.expert.v[t - 1]) / DT if t > 0 else 0.0
+    cats = [m.category for m in scene.movers]
+    tracks = log_tracks(scene.agents, cats, N)
+    log = log_tracks(scene.agents, cats, N) if agents_mode == "reactive" else tracks
+    timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0}
+    run = SceneRun(scene, planner.name, agents_mode, t0, t_end, ego, accel, tracks, timing=timing)
+    sr = renderer
+    if sr is None and (planner.needs_images or keep_front):
+        sr = scene_renderer(scene, channels=CAMERAS if planner.needs_images else ("CAM_FRONT",))
+    l2i = lidar2img(inputs.calib, inputs.spec) if planner.needs_images else None
+    P = inputs.spec.num_past_frames if planner.needs_images else 0
+    views: dict[int, torch.Tensor] = {}
+
+    def views_at(k: int) -> torch.Tensor:
+        if k not in views:
+            tk = k * STEPS_PER_KEYFRAME
+            c0 = time.perf_counter()
+            imgs = render_views(sr, tracks, tk, tuple(ego[tk, :3]))
+            c1 = time.perf_counter()
+            views[k] = normalised_views(imgs, inputs.spec)
+            timing["render"] += c1 - c0
+            timing["batch"] += time.perf_counter() - c1
+            if keep_front and k >= k0:
+                run.front.append(imgs["CAM_FRONT"])
+        return views[k]
+
+    n_pred = int(round(REACT_HORIZON_S / DT)) + 1
+    for k in range(k0, K - 1):
+        t = k * STEPS_PER_KEYFRAME
+        pose = ego[t]
+        c0 = time.perf_counter()
+        past = [global_to_lidar(lidar_xy(*ego[j * STEPS_PER_KEYFRAME, :3])[None], tuple(pose[:3]))[0]
+                for j in range(max(k - N_HISTORY, 0), k)]
+        ego_his, cmd = history_and_command(past, route_target(scene, pose, t))
+        batch = {"ego_his_trajs": ego_his[None],
+                 "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(cmd), 3).float()[None]}
+        timing["batch"] += time.perf_counter() - c0
+        if planner.needs_images:
+            img = views_at(k)
+            past_views = [views_at(max(k - p, 0)) for p in range(1, P + 1)]
+            batch = planner_batch(img, past_views, l2i, ego_his, cmd)
+        elif keep_front:
+            c1 = time.perf_counter()
+            run.front.append(render_views(sr, tracks, t, tuple(pose[:3]), jpeg=False)["CAM_FRONT"])
+            timing["render"] += time.perf_counter() - c1
+        c1 = time.perf_counter()
+        plan = np.asarray(planner.fn({"batch": batch, "expert_plan": expert_plan(scene, pose, t), "scene": scene,
+                                      "t": t}), float)
+        c2 = time.perf_counter()
+        pts = plan_to_global(plan, tuple(pose[:3]))
+        run.plans.append((t, cmd, pts))
+        steps = min(STEPS_PER_KEYFRAME, t_end - t)
+        if planner.replay:
+            for j in range(t + 1, t + steps + 1):
+                ego[j] = expert_rear_state(scene, j)
+                accel[j] = (scene.expert.v[j] - scene.expert.v[j - 1]) / DT
+        else:
+            states, acc = track(pose, pts, steps, limits, gains)
+            ego[t + 1:t + steps + 1] = states
+            accel[t + 1:t + steps + 1] = acc
+        c3 = time.perf_counter()
+        if agents_mode == "reactive":
+            cx, cy = centre_from_rear(*pose[:3])
+            react(tracks, log, scene.movers, t, ego_prediction(cx, cy, float(pose[2]), float(pose[3]), n_pred), steps)
+        timing["planner"] += c2 - c1
+        timing["tracker"] += c3 - c2
+        timing["agents"] += time.perf_counter() - c3
+        run.ticks += 1
+    return run

@@ -1,0 +1,206 @@
+"""Closed-loop metrics of one scene and their summary (formulas: ``docs/closed_loop.md``).
+
+All terms are evaluated at 10 Hz over the closed-loop steps ``t0..t_end`` on the ego box
+(``EGO_LENGTH x EGO_WIDTH``, centred ``EGO_BOX_OFFSET`` ahead of the rear axle) and the agents'
+boxes (separating-axis overlap, :func:`coirl.datamodules.synth.traffic.boxes_overlap`, the test
+the world's expert passes).
+
+==============  ========================================================================
+nc              no at-fault collision: 1; at-fault with static objects only: 0.5; else 0
+dac             drivable-area compliance: 1 iff the ego box stays inside the drivable area
+                grown by :data:`DRIVABLE_TOLERANCE` (the expert's own check) at every step
+ep              ego progress along the route / the expert's (clipped to [0, 1]; 1 when the
+                expert moves less than :data:`MIN_EXPERT_PROGRESS`)
+ttc             1 iff no step has a time-to-collision below :data:`TTC_HORIZON`
+comfort         1 iff the ego's accelerations, jerks and yaw rates stay in :data:`COMFORT`
+pdms            ``nc * dac * (5 ep + 5 ttc + 2 comfort) / 12`` (NAVSIM's PDM score form)
+==============  ========================================================================
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import shapely
+
+from coirl.datamodules.synth.expert import EGO_LENGTH, EGO_WIDTH
+from coirl.datamodules.synth.traffic import DT, box_corners, boxes_overlap
+from coirl.sim.frames import path_arclength
+from coirl.sim.loop import SceneRun
+
+STOPPED_SPEED = 0.05  # m/s: an ego slower than this is not at fault for a collision, and has no TTC
+DRIVABLE_TOLERANCE = 0.05  # m, as verify_expert
+MIN_EXPERT_PROGRESS = 5.0  # m (NAVSIM's threshold)
+TTC_HORIZON = 1.0  # s
+TTC_STEP = 0.1  # s
+# nuPlan's ego_is_comfortable bounds (also NAVSIM's), SI units
+COMFORT = {
+    "min_lon_accel": -4.05, "max_lon_accel": 2.40, "max_abs_lat_accel": 4.89, "max_abs_yaw_rate": 0.95,
+    "max_abs_yaw_accel": 1.93, "max_abs_lon_jerk": 4.13, "max_abs_mag_jerk": 8.37,
+}
+COMFORT_WINDOW = 7  # samples (0.7 s) of the Savitzky-Golay derivative filter
+WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}  # NAVSIM's weighted average
+MULTIPLIERS = ("nc", "dac")
+STATIC_PREFIX = "movable_object."  # barriers, cones: the half-penalty class of nc
+
+
+def _ego_boxes(run: SceneRun, sl: slice) -> tuple[np.ndarray, ...]:
+    """Ego box centre x, y, yaw, v ``[T]`` and corners ``[T, 4, 2]`` over the steps ``sl``."""
+    from coirl.sim.frames import centre_from_rear
+
+    e = run.ego[sl]
+    cx, cy = np.array([centre_from_rear(*r[:3]) for r in e]).T
+    return cx, cy, e[:, 2], e[:, 3], box_corners(cx, cy, e[:, 2], EGO_LENGTH, EGO_WIDTH)
+
+
+def collisions(run: SceneRun) -> list[dict]:
+    """Every agent the ego box overlaps, at its first contact: step, agent, category, ego speed,
+    ``at_fault`` (the ego moves and the agent does not come from behind: its centre is not
+    behind the ego box's rear edge)."""
+    sl = slice(run.t0, run.t_end + 1)
+    cx, cy, yaw, v, eb = _ego_boxes(run, sl)
+    tr = run.tracks
+    if tr.n_agents == 0:
+        return []
+    ab = box_corners(tr.x[:, sl], tr.y[:, sl], tr.yaw[:, sl], tr.size[:, 0:1], tr.size[:, 1:2])
+    hit = boxes_overlap(eb[None], ab) & tr.present[:, sl]
+    out = []
+    for a in np.flatnonzero(hit.any(1)):
+        n = int(np.argmax(hit[a]))
+        u = (tr.x[a, run.t0 + n] - cx[n]) * math.cos(yaw[n]) + (tr.y[a, run.t0 + n] - cy[n]) * math.sin(yaw[n])
+        rear = u < -EGO_LENGTH / 2
+        out.append({"step": run.t0 + n, "time_s": round((run.t0 + n) * DT, 2), "agent": int(a),
+                    "category": tr.category[a], "ego_speed": float(v[n]), "from_behind": bool(rear),
+                    "at_fault": bool(v[n] >= STOPPED_SPEED and not rear)})
+    return out
+
+
+def no_collision_score(cols: list[dict]) -> float:
+    """nc: 0 for an at-fault collision with a road user, 0.5 with static objects only, else 1."""
+    fault = [c for c in cols if c["at_fault"]]
+    if not fault:
+        return 1.0
+    return 0.5 if all(c["category"].startswith(STATIC_PREFIX) for c in fault) else 0.0
+
+
+def drivable_compliance(run: SceneRun) -> tuple[float, float]:
+    """(dac, fraction of steps inside): the ego box inside the drivable area (+ tolerance)."""
+    sl = slice(run.t0, run.t_end + 1)
+    *_, eb = _ego_boxes(run, sl)
+    area = run.scene.world.drivable.buffer(DRIVABLE_TOLERANCE)
+    inside = shapely.contains(area, shapely.polygons(eb))
+    return float(inside.all()), float(inside.mean())
+
+
+def progress(run: SceneRun) -> tuple[float, float, float]:
+    """(ep, ego progress m, expert progress m) along the route between ``t0`` and ``t_end``."""
+    cx, cy, *_ = _ego_boxes(run, slice(run.t0, run.t_end + 1))
+    r = run.scene.route
+    s = path_arclength(r.xy, r.s, np.stack([cx[[0, -1]], cy[[0, -1]]], axis=1))
+    ego = float(s[1] - s[0])
+    exp = float(run.scene.expert.s[run.t_end] - run.scene.expert.s[run.t0])
+    ep = 1.0 if exp < MIN_EXPERT_PROGRESS else float(np.clip(ego / exp, 0.0, 1.0))
+    return ep, ego, exp
+
+
+def ttc_violations(run: SceneRun) -> np.ndarray:
+    """``[T]`` bool: steps where the moving ego, projected at constant speed and heading, would
+    overlap an agent (projected at its own speed and heading) within :data:`TTC_HORIZON`; agents
+    already overlapping and agents behind the ego's rear edge are left out."""
+    sl = slice(run.t0, run.t_end + 1)
+    cx, cy, yaw, v, eb = _ego_boxes(run, sl)
+    tr = run.tracks
+    T = len(cx)
+    if tr.n_agents == 0:
+        return np.zeros(T, bool)
+    tau = np.arange(1, int(round(TTC_HORIZON / TTC_STEP)) + 1) * TTC_STEP  # [k]
+    ex = cx[:, None] + v[:, None] * tau * np.cos(yaw)[:, None]
+    ey = cy[:, None] + v[:, None] * tau * np.sin(yaw)[:, None]
+    ef = box_corners(ex, ey, np.broadcast_to(yaw[:, None], ex.shape), EGO_LENGTH, EGO_WIDTH)  # [T, k, 4, 2]
+    ax, ay, ayaw, av = tr.x[:, sl], tr.y[:, sl], tr.yaw[:, sl], tr.v[:, sl]
+    fx = ax[..., None] + av[..., None] * tau * np.cos(ayaw)[..., None]  # [A, T, k]
+    fy = ay[..., None] + av[..., None] * tau * np.sin(ayaw)[..., None]
+    fyaw = np.broadcast_to(ayaw[..., None], fx.shape)
+    af = box_corners(fx, fy, fyaw, tr.size[:, 0, None, None], tr.size[:, 1, None, None])  # [A, T, k, 4, 2]
+    future = boxes_overlap(ef[None], af).any(-1)  # [A, T]
+    ab = box_corners(ax, ay, ayaw, tr.size[:, 0:1], tr.size[:, 1:2])
+    now = boxes_overlap(eb[None], ab)
+    u = (ax - cx) * np.cos(yaw) + (ay - cy) * np.sin(yaw)
+    relevant = tr.present[:, sl] & ~now & (u >= -EGO_LENGTH / 2)
+    return (future & relevant).any(0) & (v >= STOPPED_SPEED)
+
+
+def savgol_derivative(x: np.ndarray, deriv: int, window: int = COMFORT_WINDOW, order: int = 3,
+                      dt: float = DT) -> np.ndarray:
+    """``deriv``-th time derivative ``[T]`` of samples ``x [T]`` by Savitzky-Golay: a degree-``order``
+    least-squares polynomial over each ``window``-sample window (the first / last window's
+    polynomial at the ends, as ``scipy.signal.savgol_filter(mode="interp")``)."""
+    n = len(x)
+    w = min(window, n if n % 2 else n - 1)
+    if w <= order:
+        return np.gradient(x, dt) if deriv == 1 else np.gradient(np.gradient(x, dt), dt)
+    h = w // 2
+    z = np.arange(-h, h + 1, dtype=float)
+    coef = np.lib.stride_tricks.sliding_window_view(np.asarray(x, float), w) @ np.linalg.pinv(
+        np.vander(z, order + 1, increasing=True)).T  # [n - 2h, order + 1]: polynomial per centre
+    c = np.clip(np.arange(n), h, n - 1 - h)
+    off = (np.arange(n) - c).astype(float)
+    k = np.arange(order + 1)
+    fall = np.where(k >= deriv, np.array([math.perm(int(i), deriv) for i in k], float), 0.0)
+    powers = off[:, None] ** np.maximum(k - deriv, 0)
+    return (coef[c - h] * fall * powers).sum(1) / dt ** deriv
+
+
+def comfort(run: SceneRun) -> tuple[float, dict[str, float]]:
+    """(1 iff every :data:`COMFORT` bound holds at every step, the extreme values) from the ego's
+    speed and heading at 10 Hz (Savitzky-Golay derivatives, window :data:`COMFORT_WINDOW`, order 3)."""
+    e = run.ego[run.t0:run.t_end + 1]
+    v, yaw = e[:, 3], np.unwrap(e[:, 2])
+    lon_a, lon_j = savgol_derivative(v, 1), savgol_derivative(v, 2)
+    yaw_r, yaw_a = savgol_derivative(yaw, 1), savgol_derivative(yaw, 2)
+    lat_a = v * yaw_r
+    lat_j = np.gradient(lat_a, DT)
+    ext = {"min_lon_accel": float(lon_a.min()), "max_lon_accel": float(lon_a.max()),
+           "max_abs_lat_accel": float(np.abs(lat_a).max()), "max_abs_yaw_rate": float(np.abs(yaw_r).max()),
+           "max_abs_yaw_accel": float(np.abs(yaw_a).max()), "max_abs_lon_jerk": float(np.abs(lon_j).max()),
+           "max_abs_mag_jerk": float(np.hypot(lon_j, lat_j).max())}
+    ok = all(ext[k] >= b if k.startswith("min") else ext[k] <= b for k, b in COMFORT.items())
+    return float(ok), ext
+
+
+def pdm_score(m: dict) -> float:
+    """``nc * dac * (5 ep + 5 ttc + 2 comfort) / 12``."""
+    avg = sum(WEIGHTS[k] * m[k] for k in WEIGHTS) / sum(WEIGHTS.values())
+    return float(np.prod([m[k] for k in MULTIPLIERS]) * avg)
+
+
+def scene_metrics(run: SceneRun) -> dict:
+    """Every metric of one run (module docstring) plus its details."""
+    cols = collisions(run)
+    dac, inside = drivable_compliance(run)
+    ep, ego_m, exp_m = progress(run)
+    ttc = ttc_violations(run)
+    c, ext = comfort(run)
+    m = {"nc": no_collision_score(cols), "dac": dac, "ep": ep, "ttc": float(not ttc.any()), "comfort": c}
+    m["pdms"] = pdm_score(m)
+    m.update({"collisions": len(cols), "at_fault_collisions": sum(c_["at_fault"] for c_ in cols),
+              "drivable_fraction": inside, "progress_m": ego_m, "expert_progress_m": exp_m,
+              "ttc_violation_steps": int(ttc.sum()), "comfort_extremes": ext, "collision_events": cols})
+    return m
+
+
+SUMMARY_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "pdms")
+
+
+def summarise(per_scene: dict[str, dict]) -> dict:
+    """Means over scenes of the scores, collision rates (share of scenes with any / at-fault
+    collision) and totals."""
+    ms = list(per_scene.values())
+    out = {k: float(np.mean([m[k] for m in ms])) for k in SUMMARY_KEYS}
+    out["collision_rate"] = float(np.mean([m["collisions"] > 0 for m in ms]))
+    out["at_fault_collision_rate"] = float(np.mean([m["at_fault_collisions"] > 0 for m in ms]))
+    out["progress_m"] = float(np.sum([m["progress_m"] for m in ms]))
+    out["expert_progress_m"] = float(np.sum([m["expert_progress_m"] for m in ms]))
+    out["scenes"] = len(ms)
+    return out

@@ -1,0 +1,299 @@
+"""coirl sim: closed-loop evaluation in the synthetic world (coirl/sim, docs/closed_loop.md).
+
+On the tiny world of conftest.py (8 scenes x 10 keyframes, 64 x 36 cameras): the expert replays
+perfectly on every scene, the tracker follows straight and curved plans within stated
+tolerances and keeps its limits, the simulator's batch at the logged pose is the DataModule's,
+reactive agents stop for a stopped ego, and the command line's outputs and errors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from coirl.cli import run
+from coirl.sim.batch import ViewSpec, history_and_command
+from coirl.sim.frames import global_to_lidar, lidar_xy
+from coirl.sim.loop import Inputs, expert_rear_state, route_target, run_scene
+from coirl.sim.metrics import scene_metrics
+from coirl.sim.planners import Planner, expert_planner
+from coirl.sim.scenes import load_scene, open_world
+from coirl.sim.tracker import Limits, track
+from tests.conftest import TINY_YAML
+
+torch.set_num_threads(1)
+D_LIDAR = 0.943713  # LIDAR_TRANSLATION[0]: lidar ahead of the rear axle
+
+
+@pytest.fixture(scope="module")
+def sim_world(tiny_world):
+    """The tiny world opened for simulation, every scene re-created once (about 1.3 s each)."""
+    w = open_world(tiny_world)
+    return w, {n: load_scene(w, n) for n in w.scene_names}
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tiny_world, tmp_path_factory):
+    """A checkpoint of an untrained tiny module as ``coirl fit`` writes one (weights, both hparams)."""
+    import lightning
+
+    from tests.test_module import tiny_module
+
+    m = tiny_module(strategy="pure_il", il_mask="none", num_past_frames=1, motion="ground")
+    data = {"dataroot": str(tiny_world), "version": "v1.0-synth", "image_size": [64, 36], "crop_top": 0,
+            "num_past_frames": 1, "normalize_mean": [0.485, 0.456, 0.406], "normalize_std": [0.229, 0.224, 0.225]}
+    d = tmp_path_factory.mktemp("sim_ckpt")
+    path = d / "tiny.ckpt"
+    torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams),
+                "datamodule_hyper_parameters": data, "pytorch-lightning_version": lightning.__version__}, path)
+    cfg = d / "sim.yaml"
+    cfg.write_text("data:\n  num_past_frames: 1\n")
+    return path, cfg, data
+
+
+# ----------------------------------------------------------------------------- expert
+
+
+def test_expert_replay_is_perfect_and_tracked_expert_stays_within_0_3_m(sim_world):
+    """The simulator's own check: the expert's log scores no collision, full compliance, no TTC
+    violation and progress exactly 1 on all 8 scenes; through the tracker it stays within 0.3 m
+    of its log with neither collision nor leaving the road."""
+    w, scenes = sim_world
+    assert len(scenes) == 8
+    for name, sc in scenes.items():
+        m = scene_metrics(run_scene(sc, expert_planner()))
+        assert (m["collisions"], m["nc"], m["dac"], m["drivable_fraction"], m["ttc"]) == (0, 1.0, 1.0, 1.0, 1.0), name
+        assert m["ep"] == pytest.approx(1.0, abs=1e-9) and m["progress_m"] == pytest.approx(m["expert_progress_m"], abs=1e-6)
+        assert m["expert_progress_m"] > 10.0
+        tracked = run_scene(sc, expert_planner(tracked=True))
+        mt = scene_metrics(tracked)
+        dev = max(math.dist(tracked.ego[t, :2], expert_rear_state(sc, t)[:2]) for t in range(tracked.t0, tracked.t_end + 1))
+        assert dev < 0.3, (name, dev)
+        assert (mt["collisions"], mt["dac"]) == (0, 1.0) and mt["ep"] > 0.99, name
+
+
+def test_command_and_history_at_the_logged_poses_are_the_caches(sim_world, tiny_world):
+    """The route-ahead command and the ego history at every logged keyframe of every scene (80,
+    all three commands) equal what prepare wrote to the cache."""
+    from coirl.datamodules import NuScenesDataModule
+
+    w, scenes = sim_world
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), image_cache=False)
+    dm.indices("val")
+    a, meta = dm.cache.arrays, dm.cache.meta
+    cmds = []
+    for name, sc in scenes.items():
+        rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+        for kf in range(sc.keyframes):
+            pose = expert_rear_state(sc, kf * 5)
+            past = [global_to_lidar(lidar_xy(*expert_rear_state(sc, j * 5)[:3])[None], tuple(pose[:3]))[0]
+                    for j in range(max(kf - 2, 0), kf)]
+            his, cmd = history_and_command(past, route_target(sc, pose, kf * 5))
+            assert cmd == a["cmd"][rows[kf]], (name, kf)
+            np.testing.assert_allclose(his.numpy(), a["ego_his_trajs"][rows[kf]], atol=1e-4)
+            cmds.append(cmd)
+    assert sorted(set(cmds)) == [0, 1, 2]
+
+
+# ----------------------------------------------------------------------------- batch
+
+
+def test_simulator_batch_at_the_logged_pose_is_the_datamodules(sim_world, tiny_world):
+    """A probe planner that replays the log (so the ego sits on the logged poses) sees, at every
+    tick, the DataModule's batch of that keyframe: the same pixels (resize to 48 x 28, crop_top 4,
+    frame T-1), lidar2img, history and command."""
+    from coirl.datamodules import NuScenesDataModule
+
+    w, scenes = sim_world
+    name = "scene-0004"  # val, with a pedestrian stepping out
+    seen = []
+
+    def probe(ctx):
+        seen.append((ctx["t"], ctx["batch"]))
+        return ctx["expert_plan"]
+
+    spec = ViewSpec((48, 28), crop_top=4, num_past_frames=1)
+    run_scene(scenes[name], Planner("probe", probe, needs_images=True, replay=True), inputs=Inputs(spec, w.calib))
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(48, 28), crop_top=4, num_past_frames=1,
+                            image_cache=False)
+    ds = dm.dataset("val")
+    a, meta = dm.cache.arrays, dm.cache.meta
+    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+    pos = {int(r): k for k, r in enumerate(ds.indices)}
+    assert [t // 5 for t, _ in seen] == list(range(2, 9))
+    for t, b in seen:
+        item = ds[pos[int(rows[t // 5])]]
+        for key in ("img", "img_past", "ego_his_trajs", "ego_fut_cmd"):
+            assert b[key].shape[1:] == item[key].shape and b[key].dtype == item[key].dtype, key
+            assert torch.equal(b[key][0], item[key]), (key, t)
+        torch.testing.assert_close(b["lidar2img"][0], item["lidar2img"], rtol=1e-6, atol=1e-6)
+        assert b["img"].abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------- tracker
+
+
+def _run_plan(state, lidar_plan, steps=30):
+    out, acc = track(np.asarray(state, float), lidar_plan, steps)
+    lid = np.array([lidar_xy(*o[:3]) for o in out])
+    return out, acc, lid
+
+
+def test_tracker_follows_straight_and_curved_plans():
+    """Tracked for the plan's whole 3 s (no re-planning): a straight plan at the ego's speed
+    within 1 mm, an accelerating one (1 m/s^2) within 0.1 m, arcs of radius 10 / 20 / -15 m at
+    5 / 8 / 6 m/s within 0.15 m at every 0.5 s point and 0.01 rad of the final heading."""
+    t = np.arange(7) * 0.5
+    l0 = lidar_xy(0.0, 0.0, 0.0)
+    straight = l0 + np.stack([10.0 * t, 0 * t], 1)
+    _, acc, lid = _run_plan([0, 0, 0, 10.0, 0], straight)
+    assert np.abs(lid[4::5] - straight[1:]).max() < 1e-3 and np.abs(acc).max() < 1e-6
+    accel = l0 + np.stack([5.0 * t + 0.5 * t * t, 0 * t], 1)
+    _, acc, lid = _run_plan([0, 0, 0, 5.0, 0], accel)
+    assert np.abs(lid[4::5] - accel[1:]).max() < 0.1 and acc[:10].mean() == pytest.approx(1.0, abs=0.1)
+    for R, V in ((10.0, 5.0), (20.0, 8.0), (-15.0, 6.0)):
+        Rr = math.copysign(math.sqrt(R * R - D_LIDAR ** 2), R)  # rear-axle radius: the lidar runs on |R|
+        th = V / abs(R) * t * np.sign(R)
+        rear = np.stack([Rr * np.sin(th), Rr * (1 - np.cos(th))], 1)
+        plan = rear + D_LIDAR * np.stack([np.cos(th), np.sin(th)], 1)
+        out, _, lid = _run_plan([0, 0, 0, V, 0], plan)
+        assert np.hypot(*(lid[4::5] - plan[1:]).T).max() < 0.15, R
+        assert abs(math.remainder(out[-1, 2] - th[-1], 2 * math.pi)) < 0.01, R
+
+
+def test_tracker_respects_its_limits():
+    """Plans that ask for too much get the limits: 3 m/s^2 up, 7 m/s^2 down, 0.6 rad of wheel at
+    0.8 rad/s, and no reversing for a plan that goes backwards."""
+    lim = Limits()
+    t = np.arange(7) * 0.5
+    l0 = lidar_xy(0.0, 0.0, 0.0)
+    _, acc, _ = _run_plan([0, 0, 0, 5.0, 0], l0 + np.stack([5.0 * t + 5.0 * t * t, 0 * t], 1), 10)  # 10 m/s^2
+    assert acc.max() == pytest.approx(lim.max_accel)
+    out, acc, _ = _run_plan([0, 0, 0, 15.0, 0], np.repeat(l0[None], 7, 0), 25)  # stop now
+    assert acc.min() == pytest.approx(-lim.max_decel) and out[-1, 3] == 0.0 and (out[:, 3] >= 0).all()
+    th = 4.0 / 3.0 * t  # a 3 m radius (the wheel would need 0.71 rad) at 4 m/s
+    out, _, _ = _run_plan([0, 0, 0, 4.0, 0], l0 + np.stack([3 * np.sin(th), 3 * (1 - np.cos(th))], 1), 20)
+    steer = np.concatenate([[0.0], out[:, 4]])
+    assert np.abs(steer).max() == pytest.approx(lim.max_steer)
+    assert np.abs(np.diff(steer)).max() <= lim.max_steer_rate * 0.1 + 1e-12
+    out, _, _ = _run_plan([0, 0, 0, 4.0, 0], l0 - np.stack([2.0 * t, 0 * t], 1), 20)  # backwards
+    assert (out[:, 3] >= 0).all() and out[-1, 3] == 0.0 and np.diff(out[:, 0]).min() >= 0
+
+
+# ----------------------------------------------------------------------------- agents
+
+
+def test_reactive_agents_stop_for_a_stopped_ego(sim_world):
+    """An ego that stops at once is rear-ended by a logged follower (not its fault); reactive
+    followers stop behind it (the world's car-following model)."""
+    w, scenes = sim_world
+    stop = Planner("stop", lambda ctx: np.zeros((6, 2)))
+    logged = scene_metrics(run_scene(scenes["scene-0005"], stop, "log"))
+    assert logged["collisions"] == 1 and logged["at_fault_collisions"] == 0
+    assert logged["collision_events"][0]["from_behind"]
+    reactive = scene_metrics(run_scene(scenes["scene-0005"], stop, "reactive"))
+    assert reactive["collisions"] == 0
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def test_score_formula_and_comfort_derivatives():
+    """PDMS multiplies NC and DAC and averages EP, TTC, C 5:5:2; the comfort derivatives are
+    exact on a cubic (Savitzky-Golay of order 3, also at the ends)."""
+    from coirl.sim.metrics import pdm_score, savgol_derivative
+
+    ok = {"nc": 1.0, "dac": 1.0, "ep": 1.0, "ttc": 1.0, "comfort": 1.0}
+    assert pdm_score(ok) == 1.0
+    assert pdm_score({**ok, "ep": 0.0}) == pytest.approx(7 / 12)  # standing still, hitting nothing
+    assert pdm_score({**ok, "comfort": 0.0}) == pytest.approx(10 / 12)
+    assert pdm_score({**ok, "nc": 0.5, "ttc": 0.0}) == pytest.approx(0.5 * 7 / 12)
+    assert pdm_score({**ok, "dac": 0.0}) == 0.0
+    t = np.arange(30) * 0.1
+    x = 2.0 + 3.0 * t - 0.5 * t ** 2 + 0.2 * t ** 3
+    np.testing.assert_allclose(savgol_derivative(x, 1), 3.0 - t + 0.6 * t ** 2, atol=1e-9)
+    np.testing.assert_allclose(savgol_derivative(x, 2), -1.0 + 1.2 * t, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _sim(world, *extra):
+    return run(["sim", "--config", TINY_YAML, "--data.dataroot", str(world), "--num_threads", "1", *extra])
+
+
+def test_sim_cv_writes_table_json_and_gifs(tiny_world, tmp_path, capsys):
+    out = tmp_path / "cv"
+    _sim(tiny_world, "--planner", "cv", "--scenes", "scene-0002,scene-0007", "--out", str(out))
+    text = capsys.readouterr().out
+    assert "planner constant velocity" in text and "PDMS" in text and "per tick: render" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenes"] == ["scene-0002", "scene-0007"] and summary["ticks"] == 14
+    rec = json.loads((out / "scene-0002.json").read_text())
+    assert len(rec["ticks"]) == 7 and rec["metrics"]["collisions"] == 1  # cv drives into the slowing car
+    assert summary["summary"]["pdms"] == pytest.approx(np.mean([summary["per_scene"][s]["pdms"] for s in summary["scenes"]]))
+    from PIL import Image
+
+    with Image.open(out / "scene-0007.gif") as gif:
+        assert gif.n_frames == 7 and gif.size[1] == 240
+
+
+def test_sim_model_runs_the_checkpoints_deployed_actor(tiny_world, tiny_ckpt, tmp_path, capsys):
+    ckpt, cfg, _ = tiny_ckpt
+    out = tmp_path / "model"
+    _sim(tiny_world, "--config", str(cfg), "--ckpt_path", str(ckpt), "--scenes", "scene-0004", "--out", str(out),
+         "--no-gif")
+    assert "planner model (il actor" in capsys.readouterr().out
+    rec = json.loads((out / "scene-0004.json").read_text())
+    plans = np.array([t["plan_global_lidar"] for t in rec["ticks"]])
+    assert plans.shape == (7, 7, 2) and np.isfinite(plans).all()
+    assert 0.0 <= rec["metrics"]["pdms"] <= 1.0 and rec["timing_s"]["planner"] > 0
+
+
+def _error(capsys, *args) -> str:
+    with pytest.raises(SystemExit) as e:
+        run(["sim", *args])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("coirl: error: "), err
+    return err[0]
+
+
+def test_sim_bad_input_is_one_clear_error(tiny_world, tiny_ckpt, tmp_path, capsys):
+    ckpt, cfg, data = tiny_ckpt
+    real = tmp_path / "real"  # nuScenes tables, no synth_meta.json
+    (real / "v1.0-synth").mkdir(parents=True)
+    shutil.copy(tiny_world / "v1.0-synth" / "sample.json", real / "v1.0-synth" / "sample.json")
+    base = ["--config", TINY_YAML]
+    msg = _error(capsys, *base, "--data.dataroot", str(real), "--planner", "cv")
+    assert "not a synthetic world" in msg and "real nuScenes" in msg
+    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--planner", "cv", "--scenes", "scene-0999")
+    assert "scene-0999" in msg and "scene-0001" in msg
+    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world))
+    assert "--ckpt_path" in msg
+    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--ckpt_path", str(ckpt))  # config: 0 past frames
+    assert "num_past_frames" in msg
+    # a checkpoint trained on a world whose cameras are 128 x 72
+    other = tmp_path / "other" / "v1.0-synth"
+    other.mkdir(parents=True)
+    for f in ("sensor.json", "calibrated_sensor.json"):
+        shutil.copy(tiny_world / "v1.0-synth" / f, other / f)
+    cs = json.loads((other / "calibrated_sensor.json").read_text())
+    for c in cs:
+        if c["camera_intrinsic"]:
+            c["camera_intrinsic"] = [[v * 2 if i < 2 and j < 3 else v for j, v in enumerate(r)]
+                                     for i, r in enumerate(c["camera_intrinsic"])]
+    (other / "calibrated_sensor.json").write_text(json.dumps(cs))
+    sd = [{"calibrated_sensor_token": c["token"], "fileformat": "jpg", "width": 128, "height": 72} for c in cs]
+    (other / "sample_data.json").write_text(json.dumps(sd))
+    state = torch.load(ckpt, weights_only=False)
+    state["datamodule_hyper_parameters"] = {**data, "dataroot": str(other.parent)}
+    torch.save(state, tmp_path / "other.ckpt")
+    msg = _error(capsys, *base, "--config", str(cfg), "--data.dataroot", str(tiny_world),
+                 "--ckpt_path", str(tmp_path / "other.ckpt"))
+    assert "cameras differ" in msg and "64x36 here, 128x72 there" in msg
