@@ -8,6 +8,10 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("PYTHONHASHSEED", "0")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `pytest -n 2`: one intra-op thread per worker, not 2 x the cores
+    import torch
+
+    torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
 TINY_YAML = str(REPO / "tests" / "configs" / "tiny.yaml")
 
