@@ -36,11 +36,15 @@
 #   the flat ground, camera-only (coirl/model/motion.py). Seeds 0-4, IL actor test L2 avg:
 #   1.973 / 2.113 / 2.157 / 1.943 / 2.293 m (constant velocity 2.293, per-command mean 3.234;
 #   camera-only with stacked frames it was 3.231 on seed 0);
-#   costs ~0.1 s per iteration.
+#   costs ~0.1 s per iteration. Then its window narrowed to the ego's road (x +-6 m, clip 0.3;
+#   gross matching errors 7 % -> 0-2 %), the competition exchanges the actors' ego_embed (the
+#   motion embedding) with the decoders, and the step got cheaper (sky crop, small_cnn
+#   [8, 16, 32, 96], foreach AdamW): seeds 0-4
+#   2.000 / 1.962 / 2.052 / 1.849 / 1.916 m (RL actor 2.027 / 1.892 / 1.955 / 1.922 / 1.935).
 model:
   backbone: small_cnn
   backbone_weights: null  # random init, offline (the paper configs load ImageNet weights)
-  small_cnn_channels: [16, 32, 64, 96]
+  small_cnn_channels: [8, 16, 32, 96]  # half the early widths: the speed comes from model.motion (see the header)
   embed_dims: 64
   num_heads: 4
   ffn_dims: 128
@@ -62,6 +66,7 @@ data:
   synthesize: true
   synth_preset: demo
   image_size: [192, 112]
+  crop_top: 32  # the sky rows: views of 192 x 80 reach the backbone (lidar2img follows)
   augment: false
   holdout_scenes: 3
   train_slice_scenes: 3  # train_slice/* in TensorBoard: L2 on 3 trained scenes beside val
