@@ -241,6 +241,14 @@ def test_sim_cv_writes_table_json_and_gifs(tiny_world, tmp_path, capsys):
 
     with Image.open(out / "scene-0007.gif") as gif:
         assert gif.n_frames == 7 and gif.size[1] == 240
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(out))
+    ea.Reload()
+    name = summary["planner"]
+    assert ea.Scalars(f"sim/{name}/pdms")[0].value == pytest.approx(summary["summary"]["pdms"], abs=1e-6)
+    assert [e.value for e in ea.Scalars(f"sim/{name}/scene_pdms")] == pytest.approx(
+        [summary["per_scene"][s]["pdms"] for s in summary["scenes"]], abs=1e-6)
 
 
 def test_sim_model_runs_the_checkpoints_deployed_actor(tiny_world, tiny_ckpt, tmp_path, capsys):

@@ -213,6 +213,19 @@ def _write_json(path: Path, obj: dict) -> None:
     atomic_write_text(str(path), json.dumps(obj, indent=1))
 
 
+def write_tensorboard(out: Path, planner: str, summary: dict, per_scene: dict[str, dict]) -> None:
+    """The run's results as TensorBoard scalars in ``out``: ``sim/<planner>/<key>`` (the means
+    over scenes, step 0) and ``sim/<planner>/scene_pdms`` (one step per scene, in run order)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(log_dir=str(out)) as tb:
+        for k, v in summary.items():
+            if isinstance(v, (int, float)):
+                tb.add_scalar(f"sim/{planner}/{k}", float(v), 0)
+        for i, m in enumerate(per_scene.values()):
+            tb.add_scalar(f"sim/{planner}/scene_pdms", float(m["pdms"]), i)
+
+
 def sim_main(argv: list[str]) -> dict:
     """Run ``coirl sim``; returns the summary dict."""
     args = parse_args(argv)
@@ -279,5 +292,7 @@ def sim_main(argv: list[str]) -> dict:
            "timing_per_tick_s": per_tick, "timing_total_s": total, "ticks": ticks, "comfort_bounds": COMFORT,
            "checkpoint": args.ckpt_path, "notes": notes}
     _write_json(out / "summary.json", _jsonable(doc))
-    print(f"closed-loop results written to {out}/ (summary.json, one JSON{' and GIF' if args.gif else ''} per scene)")
+    write_tensorboard(out, planner.name, summary, per_scene)
+    print(f"closed-loop results written to {out}/ (summary.json, one JSON{' and GIF' if args.gif else ''} per scene, "
+          f"TensorBoard scalars sim/{planner.name}/*)")
     return summary
