@@ -144,18 +144,46 @@ def split_holdout(cache: Cache, idx: np.ndarray, n_scenes: int,
 # ----------------------------------------------------------------------------- images
 
 
+def resize_rgb(bgr: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+    """RGB uint8 ``[H, W, 3]`` of a BGR image resized to ``size_wh`` (INTER_AREA when shrinking)."""
+    import cv2
+
+    w, h = size_wh
+    if bgr.shape[1] != w or bgr.shape[0] != h:
+        interp = cv2.INTER_AREA if bgr.shape[1] > w else cv2.INTER_LINEAR
+        bgr = cv2.resize(bgr, (w, h), interpolation=interp)
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
 def read_image(path: str | Path, size_wh: tuple[int, int]) -> np.ndarray:
-    """RGB uint8 ``[H, W, 3]`` of an image file resized to ``size_wh``."""
+    """RGB uint8 ``[H, W, 3]`` of an image file resized to ``size_wh`` (:func:`resize_rgb`)."""
     import cv2
 
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"image file {path} not found or not readable")
-    w, h = size_wh
-    if img.shape[1] != w or img.shape[0] != h:
-        interp = cv2.INTER_AREA if img.shape[1] > w else cv2.INTER_LINEAR
-        img = cv2.resize(img, (w, h), interpolation=interp)
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return resize_rgb(img, size_wh)
+
+
+def normalisation(mean, std) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(scale, shift)`` ``[1, 3, 1, 1]`` float32 with ``x * scale - shift = (x / 255 - mean) / std``."""
+    mean = torch.tensor(mean, dtype=torch.float64).view(1, 3, 1, 1)
+    std = torch.tensor(std, dtype=torch.float64).view(1, 3, 1, 1)
+    return (1.0 / (255.0 * std)).float(), (mean / std).float()
+
+
+def view_lidar2img(lidar2img: np.ndarray, img_size: np.ndarray, image_size: tuple[int, int],
+                   crop_top: int = 0) -> np.ndarray:
+    """``lidar2img [..., V, 4, 4]`` of camera files of ``img_size [..., V, 2]`` (w, h) -> that of
+    the views resized to ``image_size`` (W, H), ``crop_top`` rows dropped: rows 0 and 1 times
+    ``W / w`` and ``H / h``, then row 1 less ``crop_top`` times row 2. float32."""
+    w, h = image_size
+    scale = np.ones((*img_size.shape[:-1], 4), np.float64)
+    scale[..., 0] = w / img_size[..., 0]
+    scale[..., 1] = h / img_size[..., 1]
+    l2i = scale[..., None] * lidar2img
+    l2i[..., 1, :] -= crop_top * l2i[..., 2, :]  # v' = v - crop_top
+    return l2i.astype(np.float32)
 
 
 class ImageStore:
@@ -231,20 +259,12 @@ class NuScenesDataset(Dataset):
             raise DataError(f"--data.crop_top must be in [0, {self.image_size[1]}) for image_size "
                             f"{list(self.image_size)}, got {crop_top}")
         self.crop_top = int(crop_top)
-        mean = torch.tensor(mean, dtype=torch.float64).view(1, 3, 1, 1)
-        std = torch.tensor(std, dtype=torch.float64).view(1, 3, 1, 1)
-        self.scale, self.shift = (1.0 / (255.0 * std)).float(), (mean / std).float()
+        self.scale, self.shift = normalisation(mean, std)
         self.num_past_frames, self.max_agents, self.store = int(num_past_frames), max_agents, image_store
         self.photometric, self.grid_mask = photometric, grid_mask
         self.agent_group = np.array([agent_group(c) for c in cache.meta["categories"]] or [0], np.int64)
         a = cache.arrays
-        w, h = self.image_size
-        scale = np.ones((len(cache), V, 4), np.float64)
-        scale[:, :, 0] = w / a["img_size"][:, :, 0]
-        scale[:, :, 1] = h / a["img_size"][:, :, 1]
-        l2i = scale[..., None] * a["lidar2img"]  # [N, V, 4, 4], float64
-        l2i[:, :, 1] -= self.crop_top * l2i[:, :, 2]  # v' = v - crop_top
-        self.lidar2img = l2i.astype(np.float32)
+        self.lidar2img = view_lidar2img(a["lidar2img"], a["img_size"], self.image_size, self.crop_top)  # [N, V, 4, 4]
 
     def __len__(self) -> int:
         return len(self.indices)

@@ -16,11 +16,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 
-from coirl.datamodules.nuscenes import IMAGENET_MEAN, IMAGENET_STD
+from coirl.datamodules.nuscenes import IMAGENET_MEAN, IMAGENET_STD, normalisation, resize_rgb, view_lidar2img
 from coirl.datamodules.prepare import _ego_offsets
 from coirl.datamodules.schema import CAMERAS
 from coirl.sim.scenes import Calibration
@@ -37,39 +36,22 @@ class ViewSpec:
     num_past_frames: int = 0
 
 
-def resize_view(bgr: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
-    """RGB uint8 ``[H, W, 3]`` of a BGR image resized as ``datamodules.nuscenes.read_image`` does."""
-    w, h = size_wh
-    img = bgr
-    if img.shape[1] != w or img.shape[0] != h:
-        interp = cv2.INTER_AREA if img.shape[1] > w else cv2.INTER_LINEAR
-        img = cv2.resize(img, (w, h), interpolation=interp)
-    return np.ascontiguousarray(img[:, :, ::-1])
-
-
 def normalised_views(images: dict[str, np.ndarray], spec: ViewSpec) -> torch.Tensor:
     """``[V, 3, H - crop_top, W]`` float32 views from BGR images per channel."""
-    u8 = np.ascontiguousarray(np.stack([resize_view(images[ch], spec.image_size) for ch in CAMERAS]).transpose(0, 3, 1, 2))
-    mean = torch.tensor(spec.mean, dtype=torch.float64).view(1, 3, 1, 1)
-    std = torch.tensor(spec.std, dtype=torch.float64).view(1, 3, 1, 1)
-    scale, shift = (1.0 / (255.0 * std)).float(), (mean / std).float()
+    u8 = np.ascontiguousarray(np.stack([resize_rgb(images[ch], spec.image_size) for ch in CAMERAS]).transpose(0, 3, 1, 2))
+    scale, shift = normalisation(spec.mean, spec.std)
     return torch.from_numpy(u8[:, :, spec.crop_top:]).float().mul_(scale).sub_(shift)
 
 
 def lidar2img(calib: Calibration, spec: ViewSpec) -> torch.Tensor:
     """``[V, 4, 4]`` float32 lidar -> pixel of the resized, cropped views."""
-    w, h = spec.image_size
-    mats = []
+    raw = []
     for v in range(len(CAMERAS)):
         K = np.eye(4)
         K[:3, :3] = calib.K[v]
-        m = K @ np.linalg.inv(calib.cam2ego[v]) @ calib.lidar2ego
-        scale = np.ones((4, 1))
-        scale[0], scale[1] = w / calib.size[v][0], h / calib.size[v][1]
-        m = scale * m
-        m[1] -= spec.crop_top * m[2]
-        mats.append(m)
-    return torch.from_numpy(np.stack(mats).astype(np.float32))
+        raw.append(K @ np.linalg.inv(calib.cam2ego[v]) @ calib.lidar2ego)
+    size = np.asarray([calib.size[v] for v in range(len(CAMERAS))], np.float64)
+    return torch.from_numpy(view_lidar2img(np.stack(raw), size, spec.image_size, spec.crop_top))
 
 
 def history_and_command(past: list[np.ndarray], target: np.ndarray) -> tuple[torch.Tensor, int]:
