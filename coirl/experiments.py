@@ -6,10 +6,10 @@
 
 A plan (YAML)::
 
-    dataroot: data/synth-bench        # created with the preset below if missing
-    preset: bench
+    dataroot: data/synth-demo         # created with the preset below if missing
+    preset: demo
     seeds: [0, 1]
-    common: [configs/experiments/bench_cpu.yaml]      # overlays applied to every run
+    common: [configs/experiments/demo_cpu.yaml]       # overlays applied to every run
     runs:
       - {name: LAW, config: configs/law.yaml}
       - {name: CoIRL-AD, config: configs/coirl.yaml}
@@ -87,8 +87,61 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
         "diagnostics": _read_json(log_dir / "diagnostics.json", []),
         "competition": _read_json(log_dir / "competition.json", None),
         "steps": cli.trainer.global_step,
+        "val_curve": val_curves(log_dir),
+        "commit": code_commit(),
     }
     return result
+
+
+VAL_CURVE_TAGS = {"il": "val/il/L2_avg", "rl": "val/rl/L2_avg"}
+
+
+def val_curves(log_dir: Path) -> dict[str, list[list[float]]]:
+    """Validation L2 avg of each actor against iterations, from the run's TensorBoard events:
+    ``{"il": [[iteration, L2_avg], ...], "rl": [...]}`` (iteration = logged step + 1, the
+    iterations done when that validation ran)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags().get("scalars", []))
+    return {actor: [[e.step + 1, round(float(e.value), 4)] for e in acc.Scalars(tag)]
+            for actor, tag in VAL_CURVE_TAGS.items() if tag in tags}
+
+
+def code_commit() -> str:
+    """``git describe``-like id of the code that ran: the commit, ``+dirty`` when the training
+    code (coirl/, callbacks/, datamodules/, configs/; not this report code) differs from it; ``unknown`` outside git."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "coirl", "callbacks", "datamodules", "configs",
+                                ":!coirl/experiments.py", ":!configs/experiments"],
+                               cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def machine() -> str:
+    """The machine in a few words: CPU model, cores, torch version and intra-op threads."""
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
+    return f"{model}, {os.cpu_count()} cores{gpu}, torch {torch.__version__}"
 
 
 def _read_json(path: Path, default):
@@ -173,7 +226,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
         "command": "coirl experiments " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiments"] else
         f"coirl experiments --plan {plan_path} --out {out}", "seconds": round(time.time() - t0, 1),
         "run_seconds": round(sum(r.get("seconds", 0.0) for r in results), 1), "complete": True,
-        "results": results, "longtail": longtail_rows,
+        "results": results, "longtail": longtail_rows, "machine": machine(), "commit": code_commit(),
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)
