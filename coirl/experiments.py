@@ -1,6 +1,6 @@
 """Experiment runner: train and test a list of configs over seeds, write results JSON,
-``results.md`` (the paper's table format, mean +- spread over seeds) and PNG plots
-(accumulated wins and score gap, V(s'_hat) with and without competition, IL-RL gap).
+``results.md`` and PNG plots (:mod:`coirl.results_report`: the paper's table format, mean +-
+std over seeds, convergence, the competition's decisions, the paper's claims with a verdict).
 
     coirl experiments --plan configs/experiments/paper.yaml --out docs
 
@@ -25,10 +25,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -36,9 +34,8 @@ from typing import Any
 
 import yaml
 
-from coirl.report import COLUMNS, atomic_write_text
-
-ACTOR_LABEL = {"il": "IL actor", "rl": "RL actor"}
+from coirl.report import atomic_write_text
+from coirl.results_report import render_markdown, write_plots
 
 
 def load_plan(path: str) -> dict[str, Any]:
@@ -109,21 +106,26 @@ def val_curves(log_dir: Path) -> dict[str, list[list[float]]]:
             for actor, tag in VAL_CURVE_TAGS.items() if tag in tags}
 
 
+TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments.py", ":!coirl/results_report.py",
+                 ":!configs/experiments")
+
+
 def code_commit() -> str:
-    """``git describe``-like id of the code that ran: the commit, ``+dirty`` when the training
-    code (coirl/, callbacks/, datamodules/, configs/; not this report code) differs from it; ``unknown`` outside git."""
+    """The training code that ran: the last commit that changed it (:data:`TRAINING_PATH`: the
+    package, callbacks, data and configs, not this runner and its report), ``+dirty`` when it
+    has uncommitted changes; ``unknown`` outside git. Commits that touch only the report, the
+    docs or the tests do not change it, so the runs of a resumed plan compare."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "coirl", "callbacks", "datamodules", "configs",
-                                ":!coirl/experiments.py", ":!configs/experiments"],
-                               cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        head = subprocess.run(["git", "log", "-1", "--format=%h", "--abbrev=12", "--", *TRAINING_PATH], cwd=root,
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", *TRAINING_PATH], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
-    return head + ("+dirty" if dirty else "")
+    return (head or "unknown") + ("+dirty" if dirty else "")
 
 
 def machine() -> str:
@@ -235,139 +237,6 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
 
 
 # ------------------------------------------------------------------------ report
-def _agg(values: list[float]) -> str:
-    vals = [v for v in values if v is not None and not math.isnan(v)]
-    if not vals:
-        return "n/a"
-    if len(vals) == 1:
-        return f"{vals[0]:.3f}"
-    return f"{statistics.mean(vals):.3f} ± {statistics.stdev(vals):.3f}"
-
-
-def _table(rows: list[dict]) -> list[str]:
-    """Paper-format rows (L2 1s/2s/3s/avg, Col 1s/2s/3s/avg, L2xCol), mean ± std over seeds."""
-    head = "| planner | " + " | ".join(COLUMNS) + " | seeds |"
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in rows:
-        for actor, summary in r["test"].items():
-            groups.setdefault((r["name"], actor), []).append(summary)
-    for (name, actor), summaries in groups.items():
-        label = f"{name}: {ACTOR_LABEL.get(actor, 'baseline ' + actor)}"
-        cells = [_agg([s.get(c, float("nan")) for s in summaries]) for c in COLUMNS]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {len(summaries)} |")
-    return lines
-
-
-def write_plots(results: list[dict], out_dir: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    files: list[str] = []
-    comp = [r for r in results if r.get("competition")]
-    if comp:
-        fig, axes = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
-        for r in comp:
-            h = r["competition"]["history"]
-            steps = [x["step"] for x in h]
-            wins_il = [sum(1 for y in h[: i + 1] if y["winner"] == "il") for i in range(len(h))]
-            wins_rl = [sum(1 for y in h[: i + 1] if y["winner"] == "rl") for i in range(len(h))]
-            axes[0].plot(steps, wins_il, label=f"{r['name']} s{r['seed']} IL")
-            axes[0].plot(steps, wins_rl, "--", label=f"{r['name']} s{r['seed']} RL")
-            axes[1].plot(steps, [x["score_il"] - x["score_rl"] for x in h], label=f"{r['name']} s{r['seed']}")
-        axes[0].set_ylabel("accumulated wins")
-        axes[1].set_ylabel("score IL - RL")
-        axes[1].set_xlabel("iteration")
-        axes[0].legend(fontsize=6)
-        fig.tight_layout()
-        files.append(_save(fig, out_dir, "competition_wins.png"))
-    for key, fname, ylabel in (("v_ref_next", "critic_imagined_value.png", "mean V_ref(s'_hat)"),
-                               ("il_rl_gap", "il_rl_gap.png", "L2 gap IL vs RL mean trajectory (m)")):
-        series = [r for r in results if any(key in d for d in r["diagnostics"])]
-        if not series:
-            continue
-        fig, ax = plt.subplots(figsize=(6, 3.2))
-        for r in series:
-            pts = [(d["step"], d[key]) for d in r["diagnostics"] if key in d]
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], label=f"{r['name']} s{r['seed']}")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(ylabel)
-        ax.legend(fontsize=6)
-        fig.tight_layout()
-        files.append(_save(fig, out_dir, fname))
-    return files
-
-
-def _save(fig, out_dir: Path, name: str) -> str:
-    tmp = out_dir / f".tmp-{name}"
-    fig.savefig(tmp, dpi=90, format="png")
-    os.replace(tmp, out_dir / name)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return name
-
-
-def findings(results: list[dict]) -> list[str]:
-    """Plain comparisons of seed means: each run's deployed IL actor against LAW (same setting)."""
-    def mean(name: str, actor: str, key: str) -> float | None:
-        vals = [r["test"][actor][key] for r in results if r["name"] == name and actor in r["test"]]
-        return statistics.mean(vals) if vals else None
-
-    out = []
-    for base, others in (("LAW", [n for n in dict.fromkeys(r["name"] for r in results) if "cross" not in n.lower()]),
-                         ("LAW cross-city", [n for n in dict.fromkeys(r["name"] for r in results) if "cross" in n.lower()])):
-        for name in others:
-            if name == base or mean(base, "il", "L2_avg") is None:
-                continue
-            for actor in ("il", "rl"):
-                l2, col = mean(name, actor, "L2_avg"), mean(name, actor, "Col_avg")
-                if l2 is None:
-                    continue
-                bl2, bcol = mean(base, "il", "L2_avg"), mean(base, "il", "Col_avg")
-                out.append(f"- {name} {ACTOR_LABEL[actor]} vs {base}: L2 avg {l2:.3f} vs {bl2:.3f} m "
-                           f"({'better' if l2 < bl2 else 'worse'}), Col avg {col:.3f} vs {bcol:.3f} % "
-                           f"({'better' if col < bcol else 'worse' if col > bcol else 'equal'})")
-    return out or ["- (no LAW baseline in this plan)"]
-
-
-def render_markdown(doc: dict, plots: list[str]) -> str:
-    plan = doc["plan"]
-    lines = [
-        "# Results on the synthetic world",
-        "",
-        f"Produced by `{doc['command']}` on {doc['date']} in {doc.get('run_seconds', doc['seconds']) / 60:.1f} min "
-        "of training and testing "
-        f"(plan `{doc['plan_file']}`: dataroot `{plan['dataroot']}`, preset `{plan.get('preset', 'bench')}`, "
-        f"seeds {plan['seeds']}, overlays {plan.get('common', [])}).",
-        "",
-        "L2 in metres, collision in percent (ST-P3 raster protocol, averaged over 1..2k steps); "
-        "mean ± standard deviation over seeds. Baseline rows: constant velocity and per-command mean trajectory.",
-        "",
-    ]
-    for r in doc["results"]:
-        if "note" in r:
-            lines.append(f"- {r['name']}: {r['note']}")
-    lines += ["## Planners", "", *_table(doc["results"]), ""]
-    lines += ["## Findings", "", *findings(doc["results"]), ""]
-    if plan.get("notes"):
-        lines += ["## Notes", "", str(plan["notes"]).strip(), ""]
-    if doc["longtail"]:
-        lines += ["## Long-tail subsets", "", *_table([r for r in doc["longtail"] if r["test"]]), ""]
-        for r in doc["longtail"]:
-            lines.append(f"- {r['name']}, seed {r['seed']}: {r['n_tokens']} samples in the subset")
-        lines.append("")
-    lines += ["## Training", "", "| run | seed | steps | minutes |", "|---|---|---|---|"]
-    for r in doc["results"]:
-        lines.append(f"| {r['name']} | {r['seed']} | {r['steps']} | {r['seconds'] / 60:.1f} |")
-    lines.append("")
-    for p in plots:
-        lines += [f"![{p}]({p})", ""]
-    return "\n".join(lines)
-
-
 def render(out: str) -> None:
     """Re-render ``<out>/results.md`` and the plots from ``<out>/results.json`` (no training),
     taking the notes from the plan file as it is now."""

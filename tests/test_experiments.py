@@ -26,15 +26,17 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     }
     plan_file = tmp_path / "plan.yaml"
     plan_file.write_text(yaml.safe_dump(plan))
-    extra = ["--trainer.fast_dev_run", "0", "--trainer.max_steps", "2", "--trainer.limit_val_batches", "1",
-             "--trainer.val_check_interval", "2", "--trainer.limit_test_batches", "3", "--model.log_figures", "false"]
+    extra = ["--trainer.fast_dev_run", "0", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
+             "--trainer.val_check_interval", "1", "--trainer.limit_test_batches", "3", "--model.log_figures", "false"]
     doc = run_plan(str(plan_file), str(tmp_path / "out"), extra)
     out = tmp_path / "out"
     saved = json.loads((out / "results.json").read_text())
     assert [r["name"] for r in saved["results"]] == ["LAW", "CoIRL-AD"]
     law, coirl = saved["results"]
     assert set(law["test"]) == {"il", "const_vel", "mean_cmd"} and set(coirl["test"]) >= {"il", "rl"}
-    assert law["steps"] == coirl["steps"] == 2
+    assert law["steps"] == coirl["steps"] == 3
+    assert [s for s, _ in law["val_curve"]["il"]] == [1, 2, 3] and set(coirl["val_curve"]) == {"il", "rl"}
+    assert law["commit"] and saved["machine"] and saved["commit"]
     assert all(0 <= coirl["test"]["il"][k] < 100 for k in ("L2_avg", "Col_avg"))
     assert coirl["competition"]["history"] and coirl["diagnostics"]
     assert len(saved["longtail"]) == 4  # 2 models x {l2, collision}
@@ -42,6 +44,8 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     assert "| CoIRL-AD: RL actor |" in md and "| LAW: IL actor |" in md and "## Long-tail subsets" in md
     assert "coirl experiments" in md and "tiny test plan" in md
     assert (out / "competition_wins.png").stat().st_size > 1000
+    assert (out / "val_l2.png").stat().st_size > 1000
+    assert_markdown_matches_json(md, saved)
     assert doc["results"][1]["test"] == coirl["test"]
     # re-rendering from results.json reproduces the document
     from coirl.experiments import render
@@ -49,6 +53,51 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     (out / "results.md").unlink()
     render(str(out))
     assert (out / "results.md").read_text() == md
+
+
+def assert_markdown_matches_json(md: str, doc: dict) -> None:
+    """Every number of the document's tables and claims is the JSON's, formatted by the report."""
+    from coirl.report import COLUMNS
+    from coirl.results_report import ACTOR_LABEL, agg, competition_counts, convergence
+
+    lines = md.splitlines()
+
+    def row(label: str) -> list[str]:
+        hits = [ln for ln in lines if ln.startswith(f"| {label} |")]
+        assert hits, f"no row {label!r} in results.md"
+        return [c.strip() for c in hits[0].strip("|").split("|")][1:]
+
+    for r in doc["results"]:
+        for actor, summary in r["test"].items():
+            label = f"{r['name']}: {ACTOR_LABEL.get(actor, 'baseline ' + actor)}"
+            cells = row(label)
+            same = [x for x in doc["results"] if x["name"] == r["name"]]
+            assert cells[:len(COLUMNS)] == [agg([x["test"][actor][c] for x in same]) for c in COLUMNS]
+        for actor, curve in r["val_curve"].items():
+            a, b, pct = convergence(curve, r["steps"])
+            cells = row(f"{r['name']} | {ACTOR_LABEL[actor]}")
+            assert cells[1:4] == [agg([a]), agg([b]), agg([pct])]
+        if r["competition"]:
+            c = competition_counts(r["competition"])
+            cells = row(f"{r['name']} | {r['seed']}")
+            assert cells[1:7] == [str(c[k]) for k in ("comparisons", "keep", "merge", "replace", "wins_il", "wins_rl")]
+            assert c["comparisons"] == c["keep"] + c["merge"] + c["replace"] == c["wins_il"] + c["wins_rl"]
+    law, coirl = (agg([x["test"]["il"]["L2_avg"] for x in doc["results"] if x["name"] == n]) for n in ("LAW", "CoIRL-AD"))
+    claim = [ln for ln in lines if ln.startswith("- CoIRL-AD beats LAW in-city")]
+    assert claim and f"L2 avg {coirl} vs {law} m" in claim[0]
+    assert any(w in claim[0] for w in ("**reproduced**", "**not reproduced**", "**within seed spread**"))
+    for r in doc["longtail"]:
+        cells = row(f"{r['name']}: IL actor")
+        assert cells[3] == agg([x["test"]["il"]["L2_avg"] for x in doc["longtail"] if x["name"] == r["name"]])
+
+
+def test_verdicts_follow_the_seed_spread():
+    from coirl.results_report import verdict
+
+    assert verdict([1.0, 1.2], [2.0, 2.2]) == "reproduced"
+    assert verdict([2.0, 2.2], [1.0, 1.2]) == "not reproduced"
+    assert verdict([1.0, 1.4], [1.1, 1.3]) == "within seed spread"  # gap 0.0 < std 0.28
+    assert verdict([1.0], [1.5]) == "reproduced" and verdict([], [1.0]) == "not measured"
 
 
 def test_runner_resumes_keeping_finished_runs(tmp_path, monkeypatch):
