@@ -73,6 +73,7 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
         "--trainer.logger.init_args.save_dir", str(run_dir), "--trainer.logger.init_args.name", "tb",
         "--test_after_fit", "true", "--model.test_output", str(test_json), *run.get("args", []), *extra,
     ]
+    commit = code_commit()  # before the run: the code it imports now
     t0 = time.time()
     cli = coirl_main(args)
     seconds = time.time() - t0
@@ -85,7 +86,7 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
         "competition": _read_json(log_dir / "competition.json", None),
         "steps": cli.trainer.global_step,
         "val_curve": val_curves(log_dir),
-        "commit": code_commit(),
+        "commit": commit,
     }
     return result
 
@@ -242,6 +243,16 @@ def render(out: str) -> None:
     taking the notes from the plan file as it is now."""
     out_dir = Path(out)
     doc = json.loads((out_dir / "results.json").read_text())
+    if not doc.get("complete", True):  # an interrupted plan: render what has finished
+        n_runs = len(doc["plan"]["runs"]) * len(doc["plan"]["seeds"])
+        doc.setdefault("command", f"coirl experiments --plan {doc['plan_file']} --out {out} (partial: "
+                       f"{len(doc['results'])} of {n_runs} runs finished)")
+        doc.setdefault("date", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(max(
+            (out_dir / "results.json").stat().st_mtime, 0))))
+        doc.setdefault("seconds", sum(r.get("seconds", 0.0) for r in doc["results"]))
+        doc.setdefault("run_seconds", doc["seconds"])
+        doc.setdefault("longtail", [])
+        doc.setdefault("machine", machine() + " (read when rendering)")
     if Path(doc["plan_file"]).is_file():
         doc["plan"]["notes"] = load_plan(doc["plan_file"]).get("notes")
     plots = write_plots(doc["results"], out_dir)

@@ -129,6 +129,10 @@ def test_runner_resumes_keeping_finished_runs(tmp_path, monkeypatch):
     partial = json.loads((out / "results.json").read_text())
     assert partial["complete"] is False
     assert [(r["name"], r["seed"]) for r in partial["results"]] == [("A", 0), ("B", 0), ("A", 1)]
+    ex.render(str(out))  # an interrupted plan's document: what has finished, said to be partial
+    md = (out / "results.md").read_text()
+    assert "partial: 3 of 4 runs finished" in md
+    assert "| A: IL actor | n/a | n/a | n/a | 1.500 ± 0.707 |" in md
     calls.clear()
     doc = ex.run_plan(str(plan_file), str(out))
     assert calls == [("B", 1)]  # only the unfinished one ran
