@@ -27,6 +27,8 @@ ABLATIONS = (  # (the question, the full row, the ablated row): both actors comp
     ("the world model (dreaming critic)", "CoIRL-AD", "CoIRL-AD w/o wm"),
     ("our policy gradient against the release's arithmetic", "CoIRL-AD", "CoIRL-AD pg release"),
     ("the paper's competition against one that acts here", "CoIRL-AD", "CoIRL-AD l2-holdout comp"),
+    ("the RL actor and the competition on top of the same IL actor (inverse causal mask)", "CoIRL-AD", "LAW inv. AR"),
+    ("the inverse causal mask on pure IL", "LAW inv. AR", "LAW"),
 )
 
 

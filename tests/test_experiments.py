@@ -81,7 +81,8 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
             c = competition_counts(r["competition"])
             cells = row(f"{r['name']} | {r['seed']}")
             assert cells[1:7] == [str(c[k]) for k in ("comparisons", "keep", "merge", "replace", "wins_il", "wins_rl")]
-            assert c["comparisons"] == c["keep"] + c["merge"] + c["replace"] == c["wins_il"] + c["wins_rl"]
+            assert c["comparisons"] == c["keep"] + c["merge"] + c["replace"]
+            assert c["wins_il"] + c["wins_rl"] == c["merge"] + c["replace"]  # a keep has no winner
     law, coirl = (agg([x["test"]["il"]["L2_avg"] for x in doc["results"] if x["name"] == n]) for n in ("LAW", "CoIRL-AD"))
     claim = [ln for ln in lines if ln.startswith("- CoIRL-AD beats LAW in-city")]
     assert claim and f"L2 avg {coirl} vs {law} m" in claim[0]

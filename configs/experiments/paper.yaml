@@ -8,6 +8,8 @@ seeds: [0, 1, 2]
 common: [configs/experiments/demo_cpu.yaml]
 runs:
   - {name: LAW, config: configs/law.yaml}
+  # LAW with CoIRL-AD's inverse causal mask on the IL actor: separates the mask from the RL side
+  - {name: LAW inv. AR, config: configs/ablations/law_inv_ar.yaml}
   # the paper's competition: k = 100, thresholds 1 / 10, the release's score on the training batches
   - {name: CoIRL-AD, config: configs/coirl.yaml}
   # the demo's competition, one that acts on this world: position L2 on 3 held-out scenes
@@ -23,3 +25,37 @@ runs:
      args: [--data.train_cities, "[singapore]", --data.val_cities, "[boston]", --data.test_cities, "[boston]",
             --data.val_split, all_boston, --data.test_split, all_boston]}
 longtail: {baseline: LAW, model: CoIRL-AD}
+notes: |
+  Budget and world. The demo world (56 scenes: 39 trained on after 3 held out, 14 validation
+  scenes, 308 samples) and the demo's model (small CNN, D = 64, frames T-1 and T compared by the
+  camera-only ground-motion matcher), 600 iterations of batch 8, instead of the bench world and
+  Swin-T: on 2 cores it is the size at which the camera planner learns (it beats constant
+  velocity), and 9 rows x 3 seeds fit about 2.5 hours. No pretrained backbone, no ego status.
+  "LAW inv. AR" ran beside the plan in a second process with --num_threads 1, so the minutes
+  of the runs of those hours are inflated (the figures are not: same code, same data).
+
+  Why CoIRL-AD does not beat LAW in-city here: the inverse causal mask. CoIRL-AD's IL actor
+  plans backwards (the paper's inverse causal mask), LAW's has no mask. LAW with the same mask
+  ("LAW inv. AR") loses about as much as CoIRL-AD trails LAW (see the ablations), as the paper
+  itself reports for pure IL (its causality table: inv. AR degrades the IL baseline). Against
+  that same IL actor, the RL actor and the competition change little; the Ablations section
+  gives the verdicts.
+
+  The competition at the paper's settings (the release's score on the training batches, k =
+  100, thresholds 1 / 10) acted at most comparisons, but the IL actor won every one it acted
+  on: it only soft-merged the RL actor towards the IL actor, and the deployed IL actor never
+  received anything from the RL side. With the position L2 on held-out scenes (the demo's
+  competition) the RL actor won and replaced the IL actor's decoders at most comparisons.
+  pg_estimator release (the authors' arithmetic, whose actor loss has no gradient) leaves the
+  RL actor to its behaviour-cloning term and the competition's merges.
+
+  What would change this:
+  - CoIRL-AD with no mask on either actor, against LAW: does the RL side help an IL actor
+    that plans forwards? (configs/ablations/causal_no_mask.yaml, the causality table as a
+    second plan.)
+  - The RL losses kept out of the shared encoder: the RL actor's policy gradient reaches the
+    image encoder, which LAW's IL actor shares with nothing.
+  - A pretrained backbone and the paper's budget (Swin-T, 24 epochs on nuScenes): the paper's
+    margins (a few centimetres of L2) are smaller than the seed spread of a 600-iteration run.
+  - The bench world (5x the scenes) at the same budget, to see whether more scenes move the
+    ranking or only the spread.
