@@ -33,6 +33,10 @@ notes: |
   velocity), and 9 rows x 3 seeds fit about 2.5 hours. No pretrained backbone, no ego status.
   "LAW inv. AR" ran beside the plan in a second process with --num_threads 1, so the minutes
   of the runs of those hours are inflated (the figures are not: same code, same data).
+  Convergence (the table below): LAW's validation L2 no longer falls over the last 20 % of the
+  iterations; it rises by 1-2.5 % (2 of 3 seeds within the 2 % rule), i.e. it is flat and noisy
+  at this budget, not still learning. The RL actors of the rows with the paper's competition
+  drift upwards at the end (up to 12 % on a seed), while their IL actors stay flat.
 
   Why CoIRL-AD does not beat LAW in-city here: the inverse causal mask. CoIRL-AD's IL actor
   plans backwards (the paper's inverse causal mask), LAW's has no mask. LAW with the same mask
@@ -42,9 +46,9 @@ notes: |
   gives the verdicts.
 
   The competition at the paper's settings (the release's score on the training batches, k =
-  100, thresholds 1 / 10) acted at most comparisons, but the IL actor won every one it acted
-  on: it only soft-merged the RL actor towards the IL actor, and the deployed IL actor never
-  received anything from the RL side. With the position L2 on held-out scenes (the demo's
+  100, thresholds 1 / 10) acted at most comparisons, and the IL actor won all but one of those
+  (one RL win, CoIRL-AD w/o wm seed 2): it soft-merged the RL actor towards the IL actor, and
+  the deployed IL actor almost never received anything from the RL side. With the position L2 on held-out scenes (the demo's
   competition) the RL actor won and replaced the IL actor's decoders at most comparisons.
   pg_estimator release (the authors' arithmetic, whose actor loss has no gradient) leaves the
   RL actor to its behaviour-cloning term and the competition's merges.
