@@ -3,9 +3,9 @@
     python benchmarks/planner_latency.py [--ckpt_path CKPT] [--batch 1] [--rounds 20]
 
 Without ``--ckpt_path`` it builds the demo's model (configs/demo.yaml sizes, random weights).
-Both are timed in interleaved rounds on the same inputs (machine noise hits both); medians per
-sample are printed, with the largest difference between the two plans. onnxruntime is not a
-dependency: it is reported as not measured when missing. Last line:
+Both, and onnxruntime on the ONNX export (the optional ``onnx`` extra; reported as not
+measured when missing), are timed in interleaved rounds on the same inputs (machine noise hits
+all of them); medians per sample are printed, with the largest difference to the eager plan. Last line:
 ``exported_over_eager_latency: <ratio>`` (below 1: the exported program is faster).
 """
 
@@ -39,36 +39,58 @@ def main() -> None:
         model_kw, data = demo_config()
         torch.manual_seed(0)
         m = CoIRLModule(**model_kw)
-        size, what = tuple(data["image_size"]), "configs/demo.yaml model, random weights"
+        size = (data["image_size"][0], data["image_size"][1] - data.get("crop_top", 0))  # the backbone's views
+        what = "configs/demo.yaml model, random weights"
     m.eval()
     planner = DeployedPlanner(m)
+    inputs = example_inputs(planner, size, args.batch)
+    runners = {"eager": planner}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        program = load_exported(export_planner(m, size, Path(tmp) / "planner.pt2"))
+        runners["exported"] = load_exported(export_planner(m, size, Path(tmp) / "planner.pt2"))
         t_export = time.perf_counter() - t0
-    inputs = example_inputs(planner, size, args.batch)
+        onnx_note = onnx_runner(m, size, Path(tmp) / "planner.onnx", planner.inputs, runners)
     with torch.no_grad():
-        eager_out, prog_out = planner(*inputs), program(*inputs)
+        outs = {name: torch.as_tensor(f(*inputs)) for name, f in runners.items()}
         for _ in range(2):  # warm-up
-            planner(*inputs), program(*inputs)
-        times: dict[str, list[float]] = {"eager": [], "exported": []}
+            for f in runners.values():
+                f(*inputs)
+        times: dict[str, list[float]] = {name: [] for name in runners}
         for _ in range(args.rounds):
-            for name, f in (("eager", planner), ("exported", program)):
+            for name, f in runners.items():
                 t0 = time.perf_counter()
                 f(*inputs)
                 times[name].append(time.perf_counter() - t0)
     per = {k: statistics.median(v) / args.batch for k, v in times.items()}
     print(f"[planner latency] {what}; image {size[0]}x{size[1]}, batch {args.batch}, {args.rounds} interleaved rounds, "
           f"{torch.get_num_threads()} torch threads; export + load took {t_export:.1f} s")
-    print(f"    eager     {per['eager'] * 1e3:8.1f} ms per sample")
-    print(f"    exported  {per['exported'] * 1e3:8.1f} ms per sample  (max |plan difference| "
-          f"{(eager_out - prog_out).abs().max().item():.2e} m)")
-    try:
-        import onnxruntime  # noqa: F401
-        print("    onnxruntime: installed, but the ONNX path is not measured by this script yet")
-    except ImportError:
-        print("    onnxruntime: not installed (optional), not measured")
+    for name in runners:
+        diff = "" if name == "eager" else f"  (max |plan difference| {(outs['eager'] - outs[name]).abs().max().item():.2e} m)"
+        print(f"    {name:<12}{per[name] * 1e3:8.1f} ms per sample{diff}")
+    if onnx_note:
+        print(f"    onnxruntime: {onnx_note}")
     print(f"exported_over_eager_latency: {per['exported'] / per['eager']:.3f}")
+
+
+def onnx_runner(m, size, path: Path, names: list[str], runners: dict) -> str:
+    """Add ``onnxruntime`` to ``runners`` (the ``onnx`` extra); returns why not when it cannot."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return "not installed (optional: pip install -e '.[onnx]'), not measured"
+    try:
+        export_planner(m, size, path, fmt="onnx")
+    except ValueError as err:
+        return f"not measured: {err}"
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = torch.get_num_threads()
+    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def run(*inputs):
+        return session.run(None, {n: x.numpy() for n, x in zip(names, inputs)})[0]
+
+    runners["onnxruntime"] = run
+    return ""
 
 
 if __name__ == "__main__":

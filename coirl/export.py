@@ -86,8 +86,10 @@ def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: st
         else:
             try:
                 import onnx  # noqa: F401
+                import onnxscript  # noqa: F401
             except ImportError as err:
-                raise ValueError("--format onnx needs the onnx package (pip install onnx onnxscript)") from err
+                raise ValueError(f"--format onnx needs the onnx extra ({err.name} is missing): "
+                                 "pip install -e '.[onnx]'") from err
             torch.onnx.export(planner, args, str(tmp), input_names=planner.inputs, output_names=["plan"],
                               dynamic_shapes=shapes, dynamo=True)
     tmp.replace(out)  # atomic: an interrupted export leaves no half-written file

@@ -34,6 +34,38 @@ def test_exported_planner_matches_the_eager_module_at_any_batch_size(tmp_path):
         assert ref.abs().max().item() > 1e-3  # not a trivially zero plan
 
 
+def test_onnx_planner_matches_the_eager_module_in_onnxruntime(tmp_path):
+    """``--format onnx``: onnxruntime's plan equals the eager module's to 1e-4 m at batch sizes
+    other than the traced one (the optional ``onnx`` extra; skipped, with the reason, without it)."""
+    for name in ("onnx", "onnxscript"):
+        pytest.importorskip(name, reason=f"{name} not installed: pip install -e '.[onnx]'")
+    ort = pytest.importorskip("onnxruntime", reason="onnxruntime not installed: pip install -e '.[onnx]'")
+    m = tiny_module(**DEMO_LIKE).eval()
+    path = export_planner(m, (96, 56), tmp_path / "planner.onnx", fmt="onnx")
+    assert path.is_file() and not (tmp_path / "planner.partial.onnx").exists()
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == DeployedPlanner(m).inputs
+    for B in (1, 3):
+        b = make_batch(B=B, H=56, W=96, past=1, seed=B)
+        with torch.no_grad():
+            ref = m(b)
+        feed = {"img": b["img"], "img_past": b["img_past"], "lidar2img": b["lidar2img"], "cmd": b["ego_fut_cmd"]}
+        (out,) = session.run(None, {k: v.numpy() for k, v in feed.items()})
+        assert out.shape == (B, 6, 2)
+        assert abs(out - ref.numpy()).max() < 1e-4
+        assert abs(ref).max().item() > 1e-3
+
+
+def test_inverse_4x4_is_linalg_inv():
+    """The export path's closed-form inverse (ONNX has no inverse operator) against torch.linalg.inv."""
+    from coirl.model.perception import inverse_4x4
+
+    m = torch.randn(3, 6, 4, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(inverse_4x4(m), torch.linalg.inv(m), atol=1e-10)
+    eye = inverse_4x4(m) @ m
+    assert torch.allclose(eye, torch.eye(4, dtype=torch.float64).expand_as(eye), atol=1e-10)
+
+
 def test_export_bad_input_is_one_clear_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         run(["export", "--ckpt_path", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "p.pt2")])

@@ -120,6 +120,37 @@ def resolve_backbone_weights(backbone: str, weights: str | None) -> str | None:
     return weights
 
 
+def inverse_4x4(m: Tensor) -> Tensor:
+    """Inverse of 4 x 4 matrices ``[..., 4, 4]`` by the adjugate (Laplace expansion in 2 x 2
+    minors): elementwise arithmetic only, so it exports to ONNX, which has no inverse operator.
+    Same result as ``torch.linalg.inv`` to rounding for the well-conditioned lidar2img."""
+    a = [[m[..., i, j] for j in range(4)] for i in range(4)]
+    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
+    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
+    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
+    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
+    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
+    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
+    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
+    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
+    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
+    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
+    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
+    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    rows = [
+        [a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3, -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3,
+         a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3, -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3],
+        [-a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1, a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1,
+         -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1, a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1],
+        [a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0, -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0,
+         a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0, -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0],
+        [-a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0, a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0,
+         -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0, a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0],
+    ]
+    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2) / det[..., None, None]
+
+
 class _SwinTrunk(nn.Module):
     """torchvision Swin-T without its classifier: last stage + final LayerNorm.
 
@@ -349,7 +380,10 @@ class PositionEncoder(nn.Module):
         vv = vv.reshape(-1, 1) * d
         dd = d.expand_as(uu)
         pts = torch.stack([uu, vv, dd, torch.ones_like(dd)], dim=-1)  # [hw, K, 4]
-        img2lidar = torch.linalg.inv(lidar2img.double()).float()  # [B, V, 4, 4]
+        if torch.compiler.is_exporting():  # coirl export: ONNX has no matrix inverse
+            img2lidar = inverse_4x4(lidar2img.double()).float()
+        else:
+            img2lidar = torch.linalg.inv(lidar2img.double()).float()  # [B, V, 4, 4]
         xyz = torch.einsum("bvij,pkj->bvpki", img2lidar[..., :3, :], pts)  # [B, V, hw, K, 3]
         return (xyz - self.range_min) / (self.range_max - self.range_min)
 
