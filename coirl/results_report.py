@@ -130,11 +130,20 @@ def verdict(model: list[float], base: list[float], words: tuple[str, str] = ("re
     return words[0] if diff < 0 else words[1]
 
 
-def _claim_line(claim: str, rows_model: list[dict], name_m: str, rows_base: list[dict], name_b: str) -> str:
+def _compare(rows: list[dict], name_m: str, name_b: str, actor: str,
+             words: tuple[str, str] = ("reproduced", "not reproduced"), bold: bool = False) -> list[str]:
+    """``L2 avg <m> vs <b> m: <verdict>`` and the same for Col avg, for the rows' ``actor``."""
     parts = []
     for key, unit in (("L2_avg", "m"), ("Col_avg", "%")):
-        m, b = _values(rows_model, name_m, "il", key), _values(rows_base, name_b, "il", key)
-        parts.append(f"{key.replace('_avg', ' avg')} {agg(m)} vs {agg(b)} {unit}: **{verdict(m, b)}**")
+        m, b = _values(rows, name_m, actor, key), _values(rows, name_b, actor, key)
+        if m and b:
+            v = verdict(m, b, words)
+            parts.append(f"{key.replace('_avg', ' avg')} {agg(m)} vs {agg(b)} {unit}: " + (f"**{v}**" if bold else v))
+    return parts
+
+
+def _claim_line(claim: str, rows: list[dict], name_m: str, name_b: str) -> str:
+    parts = _compare(rows, name_m, name_b, "il", bold=True)
     return f"- {claim} (deployed IL actors, {name_m} vs {name_b}): " + "; ".join(parts)
 
 
@@ -143,14 +152,14 @@ def claims(doc: dict) -> list[str]:
     results, lines = doc["results"], []
     for claim, name_m, name_b in CLAIMS:
         if _values(results, name_m, "il", "L2_avg") and _values(results, name_b, "il", "L2_avg"):
-            lines.append(_claim_line(claim, results, name_m, results, name_b))
+            lines.append(_claim_line(claim, results, name_m, name_b))
     lt = doc.get("plan", {}).get("longtail")
     rows = [r for r in doc.get("longtail", []) if r.get("test")]
     if lt and rows:
         for kind in ("l2", "collision"):
             m, b = f"{lt['model']} (long-tail {kind})", f"{lt['baseline']} (long-tail {kind})"
             if _values(rows, m, "il", "L2_avg") and _values(rows, b, "il", "L2_avg"):
-                lines.append(_claim_line(f"CoIRL-AD beats LAW on the long-tail {kind} subset", rows, m, rows, b))
+                lines.append(_claim_line(f"CoIRL-AD beats LAW on the long-tail {kind} subset", rows, m, b))
     lines.append("- Verdict rule: a difference of seed means larger than the larger of the two seed standard "
                  "deviations counts; anything smaller is within seed spread.")
     return lines
@@ -161,12 +170,7 @@ def ablations(results: list[dict]) -> list[str]:
     lines = []
     for question, full, ablated in ABLATIONS:
         for actor in ("il", "rl"):
-            parts = []
-            for key, unit in (("L2_avg", "m"), ("Col_avg", "%")):
-                m, b = _values(results, full, actor, key), _values(results, ablated, actor, key)
-                if m and b:
-                    parts.append(f"{key.replace('_avg', ' avg')} {agg(m)} vs {agg(b)} {unit}: "
-                                 f"{verdict(m, b, ('better with it', 'worse with it'))}")
+            parts = _compare(results, full, ablated, actor, ("better with it", "worse with it"))
             if parts:
                 lines.append(f"- {question} ({ACTOR_LABEL[actor]}s, {full} vs {ablated}): " + "; ".join(parts))
     return lines
