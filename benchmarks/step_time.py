@@ -129,7 +129,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def demo_config(path: Path = DEMO_CONFIG) -> tuple[dict, dict]:
     """(model kwargs, data section) of ``path`` read over its ``# base:`` chain."""
-    from coirl.cli import config_bases
+    from coirl.config import config_bases
 
     model: dict = {}
     data: dict = {}

@@ -70,7 +70,8 @@ from torch import Tensor, nn
 
 from lightning.pytorch.utilities import rank_zero_warn
 
-from coirl.report import atomic_write_text
+from coirl.config import UserError
+from coirl.atomic import atomic_write_text
 from coirl.rewards import competition_score
 from coirl.rewards.terms import COMPETITION_SCORES
 
@@ -92,6 +93,7 @@ RELEASE_MODULES: tuple[str, ...] = (
 # of the gap at once.
 INPUT_EMBEDDINGS: tuple[str, ...] = ("ego_embed",)
 KEEP, MERGE, REPLACE = "keep", "merge", "replace"
+MODES: tuple[str, ...] = ("exchange", "observe", "disabled")
 COLLISION_PROTOCOLS: tuple[str, ...] = ("raster", "exact")
 
 
@@ -108,7 +110,7 @@ def exchanged_tensors(actor: nn.Module, name: str) -> list[Tensor]:
     try:
         return [actor.get_parameter(name)]
     except AttributeError:
-        raise ValueError(f"Competition.modules: the actor has no module or parameter named {name!r}") from None
+        raise UserError(f"Competition.modules: the actor has no module or parameter named {name!r}") from None
 
 
 def decide(score_il: float, score_rl: float, min_gap: float, max_gap: float) -> tuple[str, str | None]:
@@ -145,30 +147,38 @@ class Competition(pl.Callback):
         score_on: str = "train",
         gap_scale: float | None = None,
         collision_protocol: str = "raster",
+        mode: str = "exchange",
     ) -> None:
         """See the module docstring; ``min_gap`` / ``max_gap`` are on the release score's
         scale (summed over ``every_n_steps`` iterations) and multiplied by ``gap_scale``;
         ``collision_protocol`` is the release score's collision check ("raster": the
-        ST-P3 raster of the metric, as the release; "exact": box overlap, on device)."""
+        ST-P3 raster of the metric, as the release; "exact": box overlap, on device).
+        ``mode``: ``exchange`` (the paper), ``observe`` (score, decide and log, never exchange:
+        what the competition would do, with both actors left to their own losses) or ``disabled``.
+        A module with one actor (LAW, the single-actor strategies) has no competition."""
+        if mode not in MODES:
+            raise UserError(f"Competition.mode={mode!r} is not one of {', '.join(MODES)}")
         if every_n_steps < 1:
-            raise ValueError(f"Competition.every_n_steps={every_n_steps} must be >= 1")
+            raise UserError(f"Competition.every_n_steps={every_n_steps} must be >= 1")
         if not min_gap <= max_gap:
-            raise ValueError(f"Competition: min_gap={min_gap} must not exceed max_gap={max_gap}")
+            raise UserError(f"Competition: min_gap={min_gap} must not exceed max_gap={max_gap}")
         if not 0.0 <= p <= 1.0:
-            raise ValueError(f"Competition.p={p} must lie in [0, 1]")
+            raise UserError(f"Competition.p={p} must lie in [0, 1]")
         if score not in COMPETITION_SCORES:
-            raise ValueError(f"Competition.score={score!r} is not one of {', '.join(COMPETITION_SCORES)}")
+            raise UserError(f"Competition.score={score!r} is not one of {', '.join(COMPETITION_SCORES)}")
         if score_on not in ("train", "holdout"):
-            raise ValueError(f"Competition.score_on={score_on!r} is not one of train, holdout")
+            raise UserError(f"Competition.score_on={score_on!r} is not one of train, holdout")
         if gap_scale is not None and not gap_scale > 0:
-            raise ValueError(f"Competition.gap_scale={gap_scale} must be > 0")
+            raise UserError(f"Competition.gap_scale={gap_scale} must be > 0")
         if collision_protocol not in COLLISION_PROTOCOLS:
-            raise ValueError(f"Competition.collision_protocol={collision_protocol!r} is not one of raster, exact")
+            raise UserError(f"Competition.collision_protocol={collision_protocol!r} is not one of raster, exact")
         if gap_scale is None and score != "release":
             rank_zero_warn(
                 f"Competition(score={score!r}): min_gap / max_gap are on the release score's scale; "
                 "set Competition.gap_scale for this score (e.g. 3.5 for l2), or to 1.0 to keep them as they are"
             )
+        self.mode = mode
+        self.active = False  # set in setup: on, and the module has an IL and an RL actor
         self.every_n_steps = every_n_steps
         self.min_gap = min_gap
         self.max_gap = max_gap
@@ -187,10 +197,9 @@ class Competition(pl.Callback):
     # -------------------------------------------------------------- checks
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         actors = getattr(pl_module, "actors", {})
-        if "il" not in actors or "rl" not in actors:
-            raise ValueError(
-                f"Competition needs an IL and an RL actor; strategy {pl_module.hparams.get('strategy')!r} has {list(actors)}"
-            )
+        self.active = self.mode != "disabled" and "il" in actors and "rl" in actors
+        if not self.active:
+            return
         if self._default_modules:
             for name in INPUT_EMBEDDINGS:
                 present = [getattr(actors[k], name, None) is not None for k in ("il", "rl")]
@@ -199,15 +208,17 @@ class Competition(pl.Callback):
         for name in self.modules:
             a, b = exchanged_tensors(actors["il"], name), exchanged_tensors(actors["rl"], name)
             if [t.shape for t in a] != [t.shape for t in b]:
-                raise ValueError(f"Competition.modules: {name!r} has different shapes in the IL and RL actors")
+                raise UserError(f"Competition.modules: {name!r} has different shapes in the IL and RL actors")
         if self.score_on == "holdout" and stage == "fit":
             dm = trainer.datamodule
             if dm is None or not hasattr(dm, "holdout_dataloader") or not dm.hparams.get("holdout_scenes", 0):
-                raise ValueError("Competition(score_on='holdout') needs a datamodule with held-out scenes: "
+                raise UserError("Competition(score_on='holdout') needs a datamodule with held-out scenes: "
                                  "set --data.holdout_scenes > 0")
 
     # ------------------------------------------------------------ training
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if not self.active:
+            return
         if self.score_on == "train":
             plans = outputs["plans"]
             for name in ("il", "rl"):
@@ -231,7 +242,7 @@ class Competition(pl.Callback):
             with trainer.strategy.precision_plugin.forward_context():
                 for batch in loader:
                     batch = move_data_to_device(batch, pl_module.device)
-                    plans = pl_module.actor_plans(batch)
+                    plans = pl_module.planner.plan_batch(batch)
                     for name in total:
                         s = competition_score(plans[name].float(), batch, pl_module.reward_cfg, self.score,
                                               self.collision_protocol)
@@ -250,7 +261,8 @@ class Competition(pl.Callback):
         action, winner = decide(s_il, s_rl, self.gap_scale * self.min_gap, self.gap_scale * self.max_gap)
         if winner is not None:
             loser = "rl" if winner == "il" else "il"
-            exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)
+            if self.mode == "exchange":
+                exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)
             self.wins[winner] += 1
         self.comparisons += 1
         step = trainer.global_step if trainer is not None else self.comparisons
@@ -271,6 +283,8 @@ class Competition(pl.Callback):
 
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         """Write the comparison history to ``<log_dir>/competition.json`` (atomic) for reports."""
+        if not self.active:
+            return
         log_dir = trainer.log_dir  # a collective under DDP: every rank must ask
         if trainer.is_global_zero and log_dir:
             atomic_write_text(os.path.join(log_dir, "competition.json"),

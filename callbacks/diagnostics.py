@@ -15,7 +15,7 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 
-from coirl.report import atomic_write_text
+from coirl.atomic import atomic_write_text
 
 
 def trajectory_gap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

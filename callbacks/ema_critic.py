@@ -7,26 +7,22 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from coirl.config import UserError
 
 
 class EMACritic(pl.Callback):
     """After every training iteration: ``ref <- decay * ref + (1 - decay) * critic``.
 
+    Inert for a module without a critic (LAW, the RL methods without one: pggs, "w/o wm").
     Deterministic tensor arithmetic, so under DDP every rank computes the same
     reference critic from the same (synchronised) critic.
     """
 
     def __init__(self, decay: float = 0.9) -> None:
         if not 0.0 <= decay <= 1.0:
-            raise ValueError(f"EMACritic.decay={decay} must lie in [0, 1]")
+            raise UserError(f"EMACritic.decay={decay} must lie in [0, 1]")
         self.decay = decay
         self.updates = 0
-
-    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
-        if getattr(pl_module, "critic", None) is None or getattr(pl_module, "reference_critic", None) is None:
-            if getattr(pl_module, "rl_name", None) is not None:
-                return  # an RL method without a critic (pggs, "w/o wm"): nothing to average
-            raise ValueError("EMACritic needs a module with `critic` and `reference_critic` (a strategy with an RL actor)")
 
     @torch.no_grad()
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:

@@ -1,5 +1,5 @@
 """Experiment runner: train and test a list of configs over seeds, write results JSON,
-``results.md`` and PNG plots (:mod:`coirl.results_report`: the paper's table format, mean +-
+``results.md`` and PNG plots (:mod:`coirl.experiments_report`: the paper's table format, mean +-
 std over seeds, convergence, the competition's decisions, the paper's claims with a verdict).
 
     coirl experiments --plan configs/experiments/paper.yaml --out docs
@@ -34,8 +34,9 @@ from typing import Any
 
 import yaml
 
-from coirl.report import atomic_write_text
-from coirl.results_report import render_markdown, write_plots
+from coirl.config import UserError
+from coirl.atomic import atomic_write_text
+from coirl.experiments_report import render_markdown, write_plots
 
 
 def load_plan(path: str) -> dict[str, Any]:
@@ -58,7 +59,8 @@ def _slug(name: str) -> str:
 
 
 def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str]) -> dict[str, Any]:
-    from coirl.cli import run as coirl_main
+    from coirl.config import expand_configs
+    from coirl.lightning_cli import lightning_main
 
     run_dir = out / "runs" / f"{_slug(run['name'])}-seed{seed}"
     test_json = run_dir / "test.json"
@@ -75,7 +77,7 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
     ]
     commit = code_commit()  # before the run: the code it imports now
     t0 = time.time()
-    cli = coirl_main(args)
+    cli = lightning_main(expand_configs(args))
     seconds = time.time() - t0
     log_dir = Path(cli.trainer.log_dir)
     result = {
@@ -107,7 +109,7 @@ def val_curves(log_dir: Path) -> dict[str, list[list[float]]]:
             for actor, tag in VAL_CURVE_TAGS.items() if tag in tags}
 
 
-TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments.py", ":!coirl/results_report.py",
+TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments.py", ":!coirl/experiments_report.py",
                  ":!configs/experiments")
 
 
@@ -152,7 +154,8 @@ def _read_json(path: Path, default):
 
 
 def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> dict:
-    from coirl.cli import run as coirl_main
+    from coirl.config import expand_configs
+    from coirl.lightning_cli import lightning_main
 
     test_json = out / "runs" / f"{_slug(res['name'])}-seed{res['seed']}" / f"test_{tag}.json"
     args = ["test", "--config", res["config"]]
@@ -161,7 +164,7 @@ def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> 
     args += ["--data.dataroot", plan["dataroot"], "--data.token_file", tokens, "--ckpt_path", res["ckpt"],
              "--model.test_output", str(test_json), "--trainer.logger", "false",
              "--trainer.default_root_dir", str(test_json.parent)]
-    coirl_main(args)
+    lightning_main(expand_configs(args))
     return json.loads(test_json.read_text())["summary"]
 
 
@@ -180,7 +183,7 @@ def _finished(out_dir: Path) -> list[dict]:
     try:
         return list(json.loads(path.read_text()).get("results", []))
     except (json.JSONDecodeError, AttributeError) as err:
-        raise ValueError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
+        raise UserError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
 
 
 def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bool = False) -> dict[str, Any]:

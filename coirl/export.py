@@ -15,7 +15,7 @@ ego_his     [B, 2, 2] float32           only with model.ego_status other than no
 ==========  ==========================  ==============================================
 
 Output: the plan, per-step displacements ``[B, n, 2]`` (m, lidar frame), as ``forward`` of
-:class:`coirl.module.CoIRLModule` gives it.
+:class:`coirl.model.planner.Planner` gives it.
 
     coirl export --ckpt_path runs/demo/version_0/checkpoints/last.ckpt --out planner.pt2
 """
@@ -31,48 +31,36 @@ from lightning.fabric.utilities.data import AttributeDict
 from torch import Tensor, nn
 
 from coirl.datamodules.schema import CAMERAS
+from coirl.config import UserError, check_choice
+from coirl.model.planner import Planner
 from coirl.module import CoIRLModule
 
 FORMATS = ("exported_program", "onnx")
 
 
 class DeployedPlanner(nn.Module):
-    """Encoder + deployed actor of a :class:`CoIRLModule` (shares its weights; eval mode).
+    """The deployed :class:`~coirl.model.planner.Planner` alone (:meth:`Planner.deployed`: the
+    encoder and the deployed actor, sharing the module's weights; eval mode), called with
+    positional inputs in :attr:`inputs` order, as an exported program is."""
 
-    It holds only those submodules (and a copy of the hyperparameters), and runs the module's
-    own :meth:`CoIRLModule.perceive` path on them, so eager and exported plans cannot drift.
-    """
-
-    encode_frames = CoIRLModule.encode_frames
-    perceive = CoIRLModule.perceive
-    ego_input = CoIRLModule.ego_input
-    ego_status = CoIRLModule.ego_status
-
-    def __init__(self, module: CoIRLModule) -> None:
+    def __init__(self, planner: Planner) -> None:
         super().__init__()
-        self.hparams = AttributeDict(module.hparams)
-        self.deploy_actor = str(self.hparams.deploy_actor)
-        self.encoder = module.encoder
-        self.actors = nn.ModuleDict({self.deploy_actor: module.actors[self.deploy_actor]})
-        self.temporal = module.temporal
-        self.motion = module.motion
-        self.num_past_frames = int(self.hparams.num_past_frames)
-        self.inputs = ["img", *(["img_past"] if self.num_past_frames else []), "lidar2img", "cmd",
-                       *(["ego_his"] if self.hparams.ego_status != "none" else [])]
+        self.planner = planner.deployed()
+        self.deploy_actor = self.planner.deploy
+        self.inputs = self.planner.inputs
+        self.num_past_frames = self.planner.num_past_frames
         self.eval()
 
     def forward(self, img: Tensor, *rest: Tensor) -> Tensor:
-        """Inputs in :attr:`inputs` order -> plan ``[B, n, 2]`` (``CoIRLModule.forward``)."""
+        """Inputs in :attr:`inputs` order -> plan ``[B, n, 2]`` (``Planner.forward``)."""
         named = dict(zip(self.inputs[1:], rest))
-        return self.perceive(self.deploy_actor, img, named["lidar2img"], named["cmd"], named.get("img_past"),
-                             ego_his=named.get("ego_his"))["mu"]
+        return self.planner(img, named["lidar2img"], named["cmd"], named.get("img_past"), named.get("ego_his"))
 
 
-def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: str = "exported_program") -> Path:
-    """Write the deployed planner of ``module`` to ``out``; returns the path."""
-    if fmt not in FORMATS:
-        raise ValueError(f"--format {fmt!r} is not one of {', '.join(FORMATS)}")
-    planner = DeployedPlanner(module)
+def export_planner(planner: DeployedPlanner, image_size: tuple[int, int], out: str | Path,
+                   fmt: str = "exported_program") -> Path:
+    """Write ``planner`` (:class:`DeployedPlanner`) to ``out`` for views of ``image_size`` (W, H); returns the path."""
+    check_choice("--format", fmt, FORMATS)
     args = example_inputs(planner, image_size, 2)
     batch = torch.export.Dim("batch", min=1, max=4096)
     shapes = ({0: batch}, tuple({0: batch} for _ in args[1:]))  # (img, *rest)
@@ -88,7 +76,7 @@ def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: st
                 import onnx  # noqa: F401
                 import onnxscript  # noqa: F401
             except ImportError as err:
-                raise ValueError(f"--format onnx needs the onnx extra ({err.name} is missing): "
+                raise UserError(f"--format onnx needs the onnx extra ({err.name} is missing): "
                                  "pip install -e '.[onnx]'") from err
             torch.onnx.export(planner, args, str(tmp), input_names=planner.inputs, output_names=["plan"],
                               dynamic_shapes=shapes, dynamo=True)
@@ -137,7 +125,7 @@ def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
     state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
     data = state.get("datamodule_hyper_parameters") or {}
     if "image_size" not in data:
-        raise ValueError(f"--ckpt_path {ckpt}: no data.image_size in the checkpoint (not written by coirl fit)")
+        raise UserError(f"--ckpt_path {ckpt}: no data.image_size in the checkpoint (not written by coirl fit)")
     module = CoIRLModule.load_from_checkpoint(str(ckpt), map_location="cpu", backbone_weights=None)
     return module, (int(data["image_size"][0]), int(data["image_size"][1]) - int(data.get("crop_top", 0)))
 
@@ -145,11 +133,10 @@ def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
 def export_main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(prog="coirl export", description="write the deployed planner alone")
     ap.add_argument("--ckpt_path", required=True, help="a checkpoint written by coirl fit")
-    ap.add_argument("--config", default=None, help="accepted for symmetry with fit/test; the checkpoint decides")
     ap.add_argument("--format", default="exported_program", choices=FORMATS)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     module, image_size = load_checkpoint(args.ckpt_path)
-    planner = DeployedPlanner(module)
-    path = export_planner(module, image_size, args.out, args.format)
+    planner = DeployedPlanner(module.planner)
+    path = export_planner(planner, image_size, args.out, args.format)
     print(f"deployed planner ({planner.deploy_actor} actor, inputs {', '.join(planner.inputs)}) written to {path}")

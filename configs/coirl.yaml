@@ -6,8 +6,6 @@
 # (gamma = 0.5, EMA 0.9), beta = 0.005, competition every k = 100 iterations.
 model:
   strategy: decoupled
-  il_mask: inverse
-  rl_mask: inverse
   rl_method: adcgs
   sampling: step_aware
   group_size: 32
@@ -34,20 +32,20 @@ trainer:
     init_args:
       save_dir: runs
       name: coirl
-  callbacks+:
-    - class_path: coirl.callbacks.EMACritic
-      init_args:
-        decay: 0.9
-    - class_path: coirl.callbacks.Competition
-      init_args:
-        # the release's score and thresholds: (no collision, ST-P3 raster) x mean_t exp(-||d_t - d_t^e||),
-        # batch means summed over k = 100 iterations, averaged over ranks
-        every_n_steps: 100
-        min_gap: 1.0
-        max_gap: 10.0
-        p: 0.5
-        score: release
-        collision_protocol: raster
-    - class_path: coirl.callbacks.CompetitionDiagnostics
-      init_args:
-        every_n_steps: 10
+causal_mask:  # backward planning for both actors (Table causality, row 'inv. AR')
+  il: inverse
+  rl: inverse
+ema_critic:
+  decay: 0.9
+competition:
+  # the release's score and thresholds: (no collision, ST-P3 raster) x mean_t exp(-||d_t - d_t^e||),
+  # batch means summed over k = 100 iterations, averaged over ranks
+  mode: exchange
+  every_n_steps: 100
+  min_gap: 1.0
+  max_gap: 10.0
+  p: 0.5
+  score: release
+  collision_protocol: raster
+diagnostics:
+  every_n_steps: 10

@@ -5,7 +5,6 @@
 # paper's comparison trains both for 24 (its training-time table; LAW's own release used 12).
 model:
   strategy: pure_il
-  il_mask: none
 trainer:
   max_epochs: 24
   logger:

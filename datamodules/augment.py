@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 from torchvision.transforms.v2 import functional as TF
+from coirl.config import UserError
 
 N_SWITCHES = 7
 _FLT_EPSILON = float(torch.finfo(torch.float32).eps)
@@ -159,7 +160,7 @@ class GridMask:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.prob <= 1.0:
-            raise ValueError(f"--data.grid_mask_prob must be in [0, 1], got {self.prob}")
+            raise UserError(f"--data.grid_mask_prob must be in [0, 1], got {self.prob}")
         if self.mode not in (0, 1):
             raise ValueError(f"GridMask: mode must be 0 or 1, got {self.mode}")
 

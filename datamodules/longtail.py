@@ -34,7 +34,7 @@ import json
 import math
 from pathlib import Path
 
-from .atomic import atomic_write_text
+from coirl.atomic import atomic_write_text
 from .cache import DataError
 
 FORMAT = "coirl-predictions/1"

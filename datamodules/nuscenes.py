@@ -61,7 +61,8 @@ _FLAG_BYTES_ALIGN = 4096
 
 
 def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]:
-    """Official splits (``create_splits_scenes``) updated by ``<dataroot>/<version>/splits.json``."""
+    """Official splits (``create_splits_scenes``) updated by ``<dataroot>/<version>/splits.json``,
+    and ``all``: the scenes of ``train`` and ``val`` together (for a city filter, e.g. cross-city)."""
     from nuscenes.utils.splits import create_splits_scenes
 
     splits = {k: list(v) for k, v in create_splits_scenes().items()}
@@ -74,6 +75,7 @@ def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]
         if not isinstance(custom, dict) or not all(isinstance(v, list) for v in custom.values()):
             raise DataError(f"{f}: must be an object {{split: [scene names]}}")
         splits.update(custom)
+    splits.setdefault("all", sorted({*splits.get("train", []), *splits.get("val", [])}))
     return splits
 
 

@@ -34,3 +34,19 @@ def cli_args(world: Path, *configs: str, extra: tuple[str, ...] = ()) -> list[st
     for c in configs:
         args += ["--config", str(REPO / c)]
     return [*args, "--config", TINY_YAML, "--data.dataroot", str(world), *extra]
+
+
+def composed_config(*configs: str, extra: tuple[str, ...] = ()) -> dict:
+    """The config ``coirl fit --config C ...`` composes (``--print_config``), as a dict."""
+    import contextlib
+    import io
+
+    import yaml
+
+    from coirl.cli import run
+
+    out = io.StringIO()
+    args = [a for c in configs for a in ("--config", str(REPO / c))]
+    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+        run(["fit", *args, *extra, "--print_config"])
+    return yaml.safe_load(out.getvalue())

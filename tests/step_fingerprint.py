@@ -59,6 +59,7 @@ def compare(got: dict, want: dict) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--write", action="store_true", help="(re)write tests/reference/one_step.json")
+    ap.add_argument("-k", default="", help="only the configs whose test id matches (pytest -k)")
     args = ap.parse_args()
     import tempfile
 
@@ -66,7 +67,7 @@ def main() -> None:
 
     os.environ["COIRL_WRITE_REFERENCE"] = str(REFERENCE) if args.write else ""
     tmp = tempfile.mkdtemp()
-    raise SystemExit(pytest.main(["-q", "-p", "no:randomly", "tests/test_configs.py", "-k", "one_step",
+    raise SystemExit(pytest.main(["-q", "-p", "no:randomly", "tests/test_configs.py", "-k", f"one_step and ({args.k})" if args.k else "one_step",
                                   "--basetemp", tmp, "-o", "addopts="]))
 
 

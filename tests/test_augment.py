@@ -159,7 +159,7 @@ def test_paper_config_options_reach_the_train_dataset_only(root):
     assert train.photometric == PhotometricDistortion() and train.grid_mask == GridMask(0.7)
     assert dm.val_dataset().photometric is None and dm.val_dataset().grid_mask is None
     assert dm.test_dataset().photometric is None and dm.test_dataset().grid_mask is None
-    demo = yaml.safe_load((REPO / "configs/demo.yaml").read_text())["data"]
+    demo = yaml.safe_load((REPO / "configs/pieces/demo_size.yaml").read_text())["data"]
     assert demo["augment"] is False
     plain = make_dm(root, augment=demo["augment"]).train_dataset()
     assert plain.photometric is None and plain.grid_mask is None

@@ -11,7 +11,7 @@ import torch
 import torchvision
 from jsonargparse import Namespace
 
-from coirl.cli import _check_inputs
+from coirl.lightning_cli import check_inputs as _check_inputs
 from coirl.cli import run as main
 from coirl.model import perception
 from coirl.model.perception import (BackboneWeightsError, ImageEncoder, imagenet_weights_file,

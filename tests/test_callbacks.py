@@ -115,11 +115,34 @@ def test_competition_unknown_module_is_clear_error():
         comp.setup(None, m, "fit")
 
 
-def test_competition_needs_two_actors():
-    m = FakeModule()
-    del m.actors["rl"]
-    with pytest.raises(ValueError, match="IL and an RL actor"):
-        Competition().setup(None, m, "fit")
+@pytest.mark.parametrize("mode, one_actor, compares, exchanges", [
+    ("exchange", False, True, True), ("observe", False, True, False), ("disabled", False, False, False),
+    ("exchange", True, False, False)])
+def test_competition_modes_and_single_actor_modules(mode, one_actor, compares, exchanges):
+    """exchange acts; observe scores, decides and logs but leaves both actors as they are; disabled
+    and a module with one actor (LAW) do nothing."""
+    from tests.batch_factory import make_batch
+
+    m = HoldoutModule()
+    if one_actor:
+        del m.actors["rl"]
+    trainer = FakeTrainer([], m)
+    comp = Competition(every_n_steps=1, min_gap=0.0, max_gap=1e-9, mode=mode)  # any gap replaces
+    comp.setup(trainer, m, "fit")
+    b = make_batch(B=2, seed=6)
+    before = {n: _snapshot(a) for n, a in m.actors.items()}
+    trainer.global_step = 1
+    plans = {"il": b["ego_fut_trajs"], "rl": b["ego_fut_trajs"] + 1.0}
+    comp.on_train_batch_end(trainer, m, {"plans": plans}, b, 0)
+    assert comp.comparisons == int(compares) and bool(m.logged) == compares
+    if compares:
+        assert comp.history[-1]["action"] == "replace" and comp.history[-1]["winner"] == "il"
+        assert comp.wins == {"il": 1, "rl": 0} and m.logged["competition/score_gap"] > 0
+    changed = any(not torch.equal(v, before["rl"][k]) for k, v in m.actors["rl"].state_dict().items()) \
+        if "rl" in m.actors else False
+    assert changed == exchanges
+    with pytest.raises(ValueError, match="Competition.mode"):
+        Competition(mode="off")
 
 
 def test_competition_state_roundtrip():
@@ -168,20 +191,24 @@ class HoldoutModule(FakeModule):
 
         self.reward_cfg = RewardConfig()
         self.modes: list[bool] = []
+        self.planner = FakePlanner(self)
 
-    from coirl.module import CoIRLModule
 
-    actor_plans = CoIRLModule.actor_plans  # the real method over the fake encoder and actors
+class FakePlanner:
+    """The planner's ``plan_batch``: each actor's plan, recording the module's train/eval mode."""
 
-    def encode_frames(self, img, img_past=None, lidar2img=None):
-        return {"n": img.shape[0]}
+    def __init__(self, module: HoldoutModule) -> None:
+        self.module = module
 
-    def perceive(self, actor, img, lidar2img, cmd, img_past=None, frames=None, ego_his=None):
-        self.modes.append(self.training)
-        mu = self._batch["ego_fut_trajs"].clone()
-        if actor == "rl":
-            mu[..., 0] += 1.0
-        return {"mu": mu}
+    def plan_batch(self, batch: dict) -> dict:
+        plans = {}
+        for actor in self.module.actors:
+            self.module.modes.append(self.module.training)
+            mu = batch["ego_fut_trajs"].clone()
+            if actor == "rl":
+                mu[..., 0] += 1.0
+            plans[actor] = mu
+        return plans
 
 
 class FakeTrainer:
@@ -287,31 +314,16 @@ def test_competition_score_options_and_warning():
         Competition(score="col")
 
 
-def _callback_args(config: str, class_name: str) -> dict:
-    """init_args of the ``class_name`` callback of a config: its ``# base:`` chain read in order,
-    ``trainer.callbacks`` replacing the list and ``trainer.callbacks+`` appending to it."""
-    import yaml
-
-    from coirl.cli import config_bases
-    from tests.conftest import REPO
-
-    callbacks: list = []
-    for path in config_bases(str(REPO / config)):
-        trainer = (yaml.safe_load(open(path)) or {}).get("trainer") or {}
-        callbacks = list(trainer.get("callbacks", callbacks)) + list(trainer.get("callbacks+", []))
-    found = [cb.get("init_args", {}) for cb in callbacks if cb["class_path"].endswith("." + class_name)]
-    assert len(found) == 1, (config, class_name, len(found))
-    return found[0]
-
-
 @pytest.mark.parametrize("config, min_gap, max_gap", [
     ("configs/coirl.yaml", 1.0, 10.0),
     ("configs/ablations/coirl_wo_wm.yaml", 1.0, 10.0),
-    ("configs/ablations/cross_city_coirl.yaml", 0.5, 10.0),
+    ("configs/ablations/cross_city_coirl.yaml", 1.0, 10.0),
     ("configs/experiments/competition_every50.yaml", 0.5, 5.0),
 ])
 def test_paper_configs_compete_on_the_release_score(config, min_gap, max_gap):
-    args = _callback_args(config, "Competition")
-    assert args["score"] == "release"
-    assert args["min_gap"] * args.get("gap_scale", 1.0) == min_gap
-    assert args["max_gap"] * args.get("gap_scale", 1.0) == max_gap
+    from tests.conftest import composed_config
+
+    args = composed_config(config)["competition"]
+    assert args["score"] == "release" and args["mode"] == "exchange"
+    assert args["min_gap"] * (args["gap_scale"] or 1.0) == min_gap
+    assert args["max_gap"] * (args["gap_scale"] or 1.0) == max_gap

@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
-from coirl.cli import UserError, config_bases, expand_configs
+from coirl.config import UserError, config_bases, expand_configs
 from coirl.cli import run as main
 from tests.conftest import REPO, cli_args
 
@@ -93,7 +94,10 @@ def test_empty_dataroot_is_one_line(tmp_path):
 def test_print_config(tmp_path):
     proc = run_in_process("fit", "--config", str(REPO / "configs/coirl.yaml"), "--print_config")
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "beta: 0.005" in proc.stdout and "coirl.callbacks.Competition" in proc.stdout
+    cfg = yaml.safe_load(proc.stdout)
+    assert cfg["model"]["beta"] == 0.005 and cfg["competition"]["mode"] == "exchange"
+    # the masks are set by the causal_mask group only (linked to model.il_mask / rl_mask)
+    assert cfg["causal_mask"] == {"il": "inverse", "rl": "inverse"} and "il_mask" not in cfg["model"]
 
 
 def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys):

@@ -10,9 +10,9 @@ import warnings
 import pytest
 import torch
 
-from coirl.cli import QUIET_LOG_PREFIXES, QUIET_WARNINGS, _quiet_libraries
+from coirl.lightning_cli import QUIET_LOG_PREFIXES, QUIET_WARNINGS, quiet_libraries
 from coirl.cli import run as main
-from coirl.report import COLUMNS
+from coirl.callbacks.test_report import COLUMNS
 from tests.conftest import REPO, cli_args
 
 
@@ -21,7 +21,7 @@ def _quiet(message: str) -> bool:
 
 
 def test_quiet_filters_drop_only_the_listed_messages():
-    _quiet_libraries()
+    quiet_libraries()
     log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     with warnings.catch_warnings(record=True) as seen:
         # catch_warnings keeps the filters installed above; "always" goes last, after them

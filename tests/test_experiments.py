@@ -18,8 +18,8 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
         "runs": [
             {"name": "LAW", "config": str(REPO / "configs/law.yaml")},
             {"name": "CoIRL-AD", "config": str(REPO / "configs/ablations/no_competition.yaml"),
-             "args": ["--trainer.callbacks+", '{"class_path": "coirl.callbacks.Competition", '
-                      '"init_args": {"every_n_steps": 1, "min_gap": -1.0, "max_gap": 1.0e9}}']},
+             "args": ["--competition.mode", "exchange", "--competition.every_n_steps", "1",
+                      "--competition.min_gap", "-1.0", "--competition.max_gap", "1.0e9"]},
         ],
         "longtail": {"baseline": "LAW", "model": "CoIRL-AD"},
         "notes": "tiny test plan",
@@ -57,8 +57,8 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
 
 def assert_markdown_matches_json(md: str, doc: dict) -> None:
     """Every number of the document's tables and claims is the JSON's, formatted by the report."""
-    from coirl.report import COLUMNS
-    from coirl.results_report import ACTOR_LABEL, agg, competition_counts, convergence
+    from coirl.callbacks.test_report import COLUMNS
+    from coirl.experiments_report import ACTOR_LABEL, agg, competition_counts, convergence
 
     lines = md.splitlines()
 
@@ -93,7 +93,7 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
 
 
 def test_verdicts_follow_the_seed_spread():
-    from coirl.results_report import verdict
+    from coirl.experiments_report import verdict
 
     assert verdict([1.0, 1.2], [2.0, 2.2]) == "reproduced"
     assert verdict([2.0, 2.2], [1.0, 1.2]) == "not reproduced"

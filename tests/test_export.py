@@ -16,12 +16,12 @@ def test_exported_planner_matches_the_eager_module_at_any_batch_size(tmp_path):
     program holds the encoder and the IL actor only, and agrees with ``CoIRLModule.forward``
     to 1e-4 m at batch sizes other than the traced one."""
     m = tiny_module(**DEMO_LIKE).eval()
-    planner = DeployedPlanner(m)
+    planner = DeployedPlanner(m.planner)
     assert planner.inputs == ["img", "img_past", "lidar2img", "cmd"]
     kept = {id(p) for p in planner.parameters()}
     assert kept.isdisjoint(id(p) for p in m.actors["rl"].parameters())
     assert kept.isdisjoint(id(p) for p in m.world_model.parameters())
-    path = export_planner(m, (96, 56), tmp_path / "planner.pt2")
+    path = export_planner(planner, (96, 56), tmp_path / "planner.pt2")
     assert path.is_file() and not (tmp_path / "planner.partial.pt2").exists()
     program = load_exported(path)
     for B in (1, 3):
@@ -41,10 +41,10 @@ def test_onnx_planner_matches_the_eager_module_in_onnxruntime(tmp_path):
         pytest.importorskip(name, reason=f"{name} not installed: pip install -e '.[onnx]'")
     ort = pytest.importorskip("onnxruntime", reason="onnxruntime not installed: pip install -e '.[onnx]'")
     m = tiny_module(**DEMO_LIKE).eval()
-    path = export_planner(m, (96, 56), tmp_path / "planner.onnx", fmt="onnx")
+    path = export_planner(DeployedPlanner(m.planner), (96, 56), tmp_path / "planner.onnx", fmt="onnx")
     assert path.is_file() and not (tmp_path / "planner.partial.onnx").exists()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [i.name for i in session.get_inputs()] == DeployedPlanner(m).inputs
+    assert [i.name for i in session.get_inputs()] == DeployedPlanner(m.planner).inputs
     for B in (1, 3):
         b = make_batch(B=B, H=56, W=96, past=1, seed=B)
         with torch.no_grad():
@@ -73,4 +73,4 @@ def test_export_bad_input_is_one_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("coirl: error: --ckpt_path") and "none.ckpt" in err[0]
     with pytest.raises(ValueError, match="--format"):
-        export_planner(tiny_module(), (48, 32), tmp_path / "p.onnx", fmt="tflite")
+        export_planner(DeployedPlanner(tiny_module().planner), (48, 32), tmp_path / "p.onnx", fmt="tflite")

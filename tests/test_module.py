@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from coirl import objective
 from coirl.module import CoIRLModule
 from tests.batch_factory import make_batch
 
@@ -27,7 +28,7 @@ def _grads(m: CoIRLModule, loss: torch.Tensor) -> dict[str, bool]:
     m.zero_grad(set_to_none=True)
     loss.backward()
     return {
-        "backbone": any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.encoder.backbone_parameters()),
+        "backbone": any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.planner.encoder.backbone_parameters()),
         "il": _touched(m.actors["il"]),
         "rl": _touched(m.actors["rl"]),
         "critic": _touched(m.critic),
@@ -36,19 +37,35 @@ def _grads(m: CoIRLModule, loss: torch.Tensor) -> dict[str, bool]:
     }
 
 
-def _outputs(m: CoIRLModule, batch: dict) -> dict:
-    return {n: m.perceive(n, batch["img"], batch["lidar2img"], batch["ego_fut_cmd"]) for n in m.actors}
+def _outputs(m: CoIRLModule, batch: dict, img_past=None) -> dict:
+    """Every actor on frame T (the planner's encoder once)."""
+    return m.planner.perceive_all(batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], img_past,
+                                  batch.get("ego_his_trajs"))
+
+
+def _prev(m: CoIRLModule, batch: dict, names: list[str]) -> dict:
+    """The actors ``names`` on frame T-3."""
+    return m.planner.perceive_all(batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"],
+                                  batch.get("img_prev_past"), batch.get("ego_his_trajs_prev"), actors=names)
 
 
 def _il_losses(m: CoIRLModule, batch: dict) -> dict:
-    return m.il_losses(batch, _outputs(m, batch)["il"], m.perceive_prev(batch, ["il"])["il"])
+    return objective.il_objective(m.world_model, batch, _outputs(m, batch)["il"], _prev(m, batch, ["il"])["il"], m.hparams)
+
+
+def _rl_losses(m: CoIRLModule, batch: dict, cur: dict) -> tuple[dict, dict]:
+    return objective.rl_objective(m.planner, m.nets, batch, cur, None, m.reward_cfg, m.hparams)
+
+
+def _compute_losses(m: CoIRLModule, batch: dict, step: int):
+    return objective.training_objective(m.planner, m.nets, m.strategy, batch, step, m.reward_cfg, m.hparams)
 
 
 def test_actor_loss_reaches_rl_actor_and_backbone_only():
     m = tiny_module()
     b = make_batch()
     outs = _outputs(m, b)
-    losses, _ = m.rl_losses(b, outs["rl"])
+    losses, _ = _rl_losses(m, b, outs["rl"])
     g = _grads(m, losses["act"])
     assert g == {"backbone": True, "il": False, "rl": True, "critic": False, "wm": False, "ref": False}
 
@@ -56,7 +73,7 @@ def test_actor_loss_reaches_rl_actor_and_backbone_only():
 def test_critic_loss_reaches_only_the_critic():
     m = tiny_module()
     b = make_batch()
-    losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+    losses, _ = _rl_losses(m, b, _outputs(m, b)["rl"])
     g = _grads(m, losses["cri"])
     assert g == {"backbone": False, "il": False, "rl": False, "critic": True, "wm": False, "ref": False}
 
@@ -64,7 +81,7 @@ def test_critic_loss_reaches_only_the_critic():
 def test_bc_loss_reaches_rl_actor_and_backbone():
     m = tiny_module()
     b = make_batch()
-    losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+    losses, _ = _rl_losses(m, b, _outputs(m, b)["rl"])
     g = _grads(m, losses["bc"])
     assert g["rl"] and g["backbone"] and not (g["il"] or g["critic"] or g["wm"])
 
@@ -97,9 +114,9 @@ def test_strategies_build_the_right_actors(strategy):
 
 
 def test_active_losses_schedule():
-    assert [tiny_module(strategy="interval").active_losses(s) for s in range(3)] == [(True, False), (False, True), (True, False)]
-    ts = tiny_module(strategy="two_stage", rl_start_step=5)
-    assert ts.active_losses(4) == (True, False) and ts.active_losses(5) == (False, True)
+    assert [tiny_module(strategy="interval").strategy.active(s) for s in range(3)] == [(True, False), (False, True), (True, False)]
+    ts = tiny_module(strategy="two_stage", rl_start_step=5).strategy
+    assert ts.active(4, 5) == (True, False) and ts.active(5, 5) == (False, True)
 
 
 def test_bad_option_is_clear_error():
@@ -113,31 +130,31 @@ def test_bad_option_is_clear_error():
 def test_rl_methods_give_finite_losses(method):
     m = tiny_module(rl_method=method, sampling="naive" if method == "pggs" else "step_aware")
     b = make_batch()
-    losses, diag = m.rl_losses(b, _outputs(m, b)["rl"])
+    losses, diag = _rl_losses(m, b, _outputs(m, b)["rl"])
     assert all(torch.isfinite(v) for v in losses.values()) and "act" in losses
 
 
 @pytest.mark.parametrize("fusion", ["early", "tokens"])
 def test_temporal_variant_uses_past_frames(fusion):
     m = tiny_module(num_past_frames=2, temporal_fusion=fusion)
-    assert (m.temporal is None) == (fusion == "early")
-    assert m.encoder.in_frames == (3 if fusion == "early" else 1)
+    assert (m.planner.temporal is None) == (fusion == "early")
+    assert m.planner.encoder.in_frames == (3 if fusion == "early" else 1)
     b = make_batch(past=2)
-    out = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"])
+    out = _outputs(m, b, b["img_past"])["il"]
     for p in range(2):  # each past frame changes the plan
         shifted = b["img_past"].clone()
         shifted[:, p] += 1.0
-        out2 = m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], shifted)
+        out2 = _outputs(m, b, shifted)["il"]
         assert not torch.allclose(out["mu"], out2["mu"])
     with pytest.raises(ValueError, match="img_past"):
-        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], None)
+        _outputs(m, b, None)
     with pytest.raises(ValueError, match="img_past"):
-        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"], b["img_past"][:, :1])
+        _outputs(m, b, b["img_past"][:, :1])
     # the world model's T-3 frame is perceived with its own past frames
-    wm = m.wm_loss(out, m.perceive_prev(b, ["il"])["il"])
-    wm2 = m.wm_loss(out, m.perceive_prev(dict(b, img_prev_past=b["img_prev_past"] + 1.0), ["il"])["il"])
+    wm = objective.wm_loss(m.world_model, out, _prev(m, b, ["il"])["il"])
+    wm2 = objective.wm_loss(m.world_model, out, _prev(m, dict(b, img_prev_past=b["img_prev_past"] + 1.0), ["il"])["il"])
     assert torch.isfinite(wm) and not torch.allclose(wm, wm2)
-    parts, _, _ = m.compute_losses(b, 0)
+    parts, _, _ = _compute_losses(m, b, 0)
     assert all(torch.isfinite(v) for v in parts.values())
 
 
@@ -182,7 +199,7 @@ def _attach(m: CoIRLModule, dm) -> None:
 def test_plan_anchor_offsets_every_mode_by_the_mean_table(anchor):
     m = tiny_module(plan_anchor=anchor, rl_method="ppo_lite").eval()
     b = make_batch()
-    before = {n: m.perceive(n, b["img"], b["lidar2img"], b["ego_fut_cmd"])["modes"] for n in m.actors}
+    before = {n: o["modes"] for n, o in _outputs(m, b).items()}
     table = torch.arange(36, dtype=torch.float32).reshape(3, 6, 2) / 10.0
     _attach(m, _MeanTableDM(table))
     m._load_mean_table()
@@ -191,7 +208,7 @@ def test_plan_anchor_offsets_every_mode_by_the_mean_table(anchor):
     for n, actor in [*m.actors.items(), ("behaviour", m.behaviour_actor)]:
         assert torch.equal(actor.anchor, want), n
     for n in m.actors:  # the head's output is unchanged; the anchor is added to every mode
-        after = m.perceive(n, b["img"], b["lidar2img"], b["ego_fut_cmd"])["modes"]
+        after = _outputs(m, b)[n]["modes"]
         torch.testing.assert_close(after - before[n], want.expand_as(after))
     # a checkpoint carries the anchors; the table is not loaded twice
     m2 = tiny_module(plan_anchor=anchor, rl_method="ppo_lite")
@@ -218,10 +235,10 @@ def test_plan_anchor_bad_value_is_clear_error():
 def test_prev_frame_losses_follow_the_roles_of_each_strategy(strategy, step, expect):
     kw = dict(strategy=strategy, rl_start_step=int(strategy == "two_stage"), deploy_actor="rl" if strategy == "pure_rl" else "il")
     m = tiny_module(**kw)
-    parts, _, _ = m.compute_losses(make_batch(), step)
+    parts, _, _ = _compute_losses(m, make_batch(), step)
     assert {k for k in parts if k.endswith("_prev")} == expect
     off = tiny_module(**kw, prev_frame_loss=False)
-    assert not any(k.endswith("_prev") for k in off.compute_losses(make_batch(), step)[0])
+    assert not any(k.endswith("_prev") for k in _compute_losses(off, make_batch(), step)[0])
 
 
 def test_prev_frame_loss_values_masks_and_one_encoding_of_frame_t3():
@@ -231,26 +248,26 @@ def test_prev_frame_loss_values_masks_and_one_encoding_of_frame_t3():
     b = make_batch()
     b["ego_fut_masks_prev"][0, 3:] = 0.0
     calls = []
-    m.encoder.register_forward_hook(lambda *a: calls.append(1))
+    m.planner.encoder.register_forward_hook(lambda *a: calls.append(1))
     torch.manual_seed(0)
-    parts, _, _ = m.compute_losses(b, 0)
+    parts, _, _ = _compute_losses(m, b, 0)
     assert len(calls) == 2  # frame T once, frame T-3 once, for both actors
-    prev = m.perceive_prev(b, ["il", "rl"])
+    prev = _prev(m, b, ["il", "rl"])
     want_imi = L.imitation_l1(prev["il"]["mu"], b["ego_fut_trajs_prev"], b["ego_fut_masks_prev"])
     want_bc = 2.0 * 0.5 * L.bc_nll(prev["rl"]["mu"], prev["rl"]["sigma"], b["ego_fut_trajs_prev"], b["ego_fut_masks_prev"])
     torch.testing.assert_close(parts["imi_prev"], want_imi)
     torch.testing.assert_close(parts["bc_prev"], want_bc)
     # T-3's own expert and masks are the targets: no valid step, no loss
-    parts0, _, _ = m.compute_losses(dict(b, ego_fut_masks_prev=torch.zeros_like(b["ego_fut_masks_prev"])), 0)
+    parts0, _, _ = _compute_losses(m, dict(b, ego_fut_masks_prev=torch.zeros_like(b["ego_fut_masks_prev"])), 0)
     assert parts0["imi_prev"].item() == 0.0 and parts0["bc_prev"].item() == 0.0
 
 
 def test_prev_frame_losses_reach_their_actor_only():
     m = tiny_module()
-    parts, _, _ = m.compute_losses(make_batch(), 0)
+    parts, _, _ = _compute_losses(m, make_batch(), 0)
     g = _grads(m, parts["imi_prev"])
     assert g == {"backbone": True, "il": True, "rl": False, "critic": False, "wm": False, "ref": False}
-    parts, _, _ = m.compute_losses(make_batch(), 0)
+    parts, _, _ = _compute_losses(m, make_batch(), 0)
     g = _grads(m, parts["bc_prev"])
     assert g == {"backbone": True, "il": False, "rl": True, "critic": False, "wm": False, "ref": False}
 
@@ -288,10 +305,10 @@ def _no_grad_params(m: CoIRLModule) -> list[str]:
 def test_one_backward_reaches_every_built_parameter(kw):
     m = tiny_module(**kw)
     b = make_batch(past=kw.get("num_past_frames", 0))
-    parts, _, _ = m.compute_losses(b, 0)
+    parts, _, _ = _compute_losses(m, b, 0)
     sum(parts.values()).backward()
     assert _no_grad_params(m) == []
-    assert m.touch_idle_parameters(sum(parts.values()))[1] == []
+    assert m.idle.touch(m, sum(parts.values()))[1] == []
 
 
 def test_law_builds_neither_sigma_head_nor_waypoint_attention_nor_critic():
@@ -309,30 +326,29 @@ def test_pggs_without_critic_keeps_the_ema_callback_harmless():
     from coirl.callbacks import EMACritic
 
     cb = EMACritic()
-    cb.setup(None, tiny_module(rl_method="pggs"), "fit")
     cb.on_train_batch_end(None, tiny_module(rl_method="pggs"), None, None, 0)
     assert cb.updates == 0
-    with pytest.raises(ValueError, match="EMACritic needs"):
-        cb.setup(None, tiny_module(strategy="pure_il"), "fit")
+    cb.on_train_batch_end(None, tiny_module(strategy="pure_il"), None, None, 0)  # LAW: no critic, inert too
+    assert cb.updates == 0
 
 
 @pytest.mark.parametrize("strategy, step", [("interval", 0), ("interval", 1), ("two_stage", 0)])
 def test_idle_parameters_are_touched_then_left_without_gradient(strategy, step):
     m = tiny_module(strategy=strategy, rl_start_step=1)
-    parts, _, _ = m.compute_losses(make_batch(), step)
+    parts, _, _ = _compute_losses(m, make_batch(), step)
     total = sum(parts.values())
     total.backward(retain_graph=True)
     untouched = _no_grad_params(m)
     assert untouched  # these steps train a subset
     m.zero_grad(set_to_none=True)
-    touched, idle = m.touch_idle_parameters(total, kind=tuple(sorted(parts)))
+    touched, idle = m.idle.touch(m, total, kind=tuple(sorted(parts)))
     assert touched.item() == total.item()
     touched.backward()
     assert _no_grad_params(m) == []  # plain DDP sees every parameter ...
     names = {id(p): n for n, p in m.named_parameters()}
     assert sorted(names[id(p)] for p in idle) == sorted(untouched)
     assert all(torch.equal(p.grad, torch.zeros_like(p)) for p in idle)  # ... with exactly zero gradient
-    assert m.touch_idle_parameters(total, kind=tuple(sorted(parts)))[1] is idle  # the walk is cached per kind
+    assert m.idle.touch(m, total, kind=tuple(sorted(parts)))[1] is idle  # the walk is cached per kind
 
 
 def test_rl_init_from_il_copies_the_shared_tensors_when_the_actors_differ():
@@ -354,7 +370,7 @@ def test_release_estimator_gives_the_rl_actor_no_actor_gradient(sampling):
     for est in ("score_function", "release"):
         m = tiny_module(pg_estimator=est, sampling=sampling)
         torch.manual_seed(1)
-        losses, _ = m.rl_losses(b, _outputs(m, b)["rl"])
+        losses, _ = _rl_losses(m, b, _outputs(m, b)["rl"])
         m.zero_grad(set_to_none=True)
         losses["act"].backward()
         rl = m.actors["rl"]
@@ -382,7 +398,7 @@ def test_law_and_its_ablations_train_24_epochs_like_coirl():
 
     import yaml
 
-    from coirl.cli import config_bases
+    from coirl.config import config_bases
     from tests.conftest import REPO
 
     def max_epochs(cfg: str) -> int | None:
@@ -414,21 +430,21 @@ def test_ego_status_reaches_the_plan(kind, dims):
     assert all(a.ego_embed[0].in_features == dims for a in m.actors.values())
     m.eval()
     with torch.no_grad():
-        p0 = m.actor_plans(b)
+        p0 = m.planner.plan_batch(b)
         b2 = dict(b, ego_his_trajs=b["ego_his_trajs"] * 2.0)
-        p1 = m.actor_plans(b2)
+        p1 = m.planner.plan_batch(b2)
     assert all(not torch.allclose(p0[n], p1[n]) for n in m.actors)
-    parts, _, _ = m.compute_losses(b, 0)  # the T-3 paths read ego_his_trajs_prev
+    parts, _, _ = _compute_losses(m, b, 0)  # the T-3 paths read ego_his_trajs_prev
     sum(parts.values()).backward()
     assert all(p.grad is not None for a in m.actors.values() for p in a.ego_embed.parameters())
     with pytest.raises(ValueError, match="ego_his_trajs"):
-        m.perceive("il", b["img"], b["lidar2img"], b["ego_fut_cmd"])
+        m.planner.perceive_all(b["img"], b["lidar2img"], b["ego_fut_cmd"])
     with pytest.raises(ValueError, match="model.ego_status"):
         CoIRLModule(**{**TINY, "ego_status": "speed"})
     torch.manual_seed(0)
     plain = CoIRLModule(**TINY).eval()
     with torch.no_grad():
-        assert all(torch.equal(plain.actor_plans(b)[n], plain.actor_plans(b2)[n]) for n in plain.actors)
+        assert all(torch.equal(plain.planner.plan_batch(b)[n], plain.planner.plan_batch(b2)[n]) for n in plain.actors)
 
 
 def test_train_slice_metrics_are_logged_apart_from_val():

@@ -9,7 +9,7 @@ import torch
 
 from coirl.model.motion import PROJ_CACHE, GroundMotion
 from tests.batch_factory import lidar2img_rig, make_batch
-from tests.test_module import DEMO_LIKE, TINY, tiny_module
+from tests.test_module import DEMO_LIKE, TINY, _compute_losses, tiny_module
 
 W, H = 192, 112
 
@@ -80,16 +80,16 @@ def test_ground_motion_features_have_no_parameters_and_a_bounded_projection_cach
 
 def test_motion_features_reach_both_actors_and_need_past_frames():
     m = tiny_module(**DEMO_LIKE)
-    assert all(a.ego_embed[0].in_features == m.motion.out_dims for a in m.actors.values())
+    assert all(a.ego_embed[0].in_features == m.planner.motion.out_dims for a in m.actors.values())
     b = make_batch(B=2, H=H, W=W, past=1)
-    parts, _, _ = m.compute_losses(b, 0)
+    parts, _, _ = _compute_losses(m, b, 0)
     sum(parts.values()).backward()
     assert all(p.grad is not None for a in m.actors.values() for p in a.ego_embed.parameters())
-    frames = m.encode_frames(b["img"], b["img_past"], b["lidar2img"])
-    assert frames["motion"].shape == (2, m.motion.out_dims)
+    frames = m.planner.encode_frames(b["img"], b["img_past"], b["lidar2img"])
+    assert frames["motion"].shape == (2, m.planner.motion.out_dims)
     with pytest.raises(ValueError, match="lidar2img"):
-        m.encode_frames(b["img"], b["img_past"])
-    with pytest.raises(ValueError, match="model.num_past_frames"):
+        m.planner.encode_frames(b["img"], b["img_past"])
+    with pytest.raises(ValueError, match="num_past_frames"):
         torch.manual_seed(0)
         from coirl.module import CoIRLModule
 

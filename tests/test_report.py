@@ -1,6 +1,6 @@
 """The printed results table: rows, columns, and the verdicts against both baselines."""
 
-from coirl.report import COLUMNS, format_table
+from coirl.callbacks.test_report import COLUMNS, format_table
 
 
 def _row(l2: float) -> dict:

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from coirl.config import UserError
 from coirl.model.perception import LatentExtractor, decode_queries, query_decoder
 
 MASKS: tuple[str, ...] = ("none", "ar", "inverse")
@@ -36,7 +37,7 @@ def waypoint_mask(kind: str, n: int) -> Tensor | None:
         return torch.tril(torch.ones(n, n), diagonal=-1).bool()
     if kind == "ar":
         return torch.triu(torch.ones(n, n), diagonal=1).bool()
-    raise ValueError(f"waypoint mask {kind!r} unknown; allowed: {', '.join(MASKS)}")
+    raise UserError(f"waypoint mask {kind!r} unknown; allowed: {', '.join(MASKS)}")
 
 
 EGO_STATUS: dict[str, int] = {"none": 0, "velocity": 2, "history": 4}
@@ -50,7 +51,7 @@ def ego_status_features(ego_his_trajs: Tensor, kind: str, dt: float = 0.5) -> Te
     ``"history"``: both past velocities ``[B, 4]``; ``"none"``: None.
     """
     if kind not in EGO_STATUS:
-        raise ValueError(f"model.ego_status={kind!r} is not one of {', '.join(EGO_STATUS)}")
+        raise UserError(f"model.ego_status={kind!r} is not one of {', '.join(EGO_STATUS)}")
     if kind == "none":
         return None
     if ego_his_trajs.dim() != 3 or ego_his_trajs.shape[1:] != (2, 2):
@@ -100,7 +101,7 @@ class Actor(nn.Module):
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
-            raise ValueError(f"Actor: need 0 < sigma_min <= sigma_max, got {sigma_min}, {sigma_max}")
+            raise UserError(f"Actor: need 0 < sigma_min <= sigma_max, got {sigma_min}, {sigma_max}")
         self.n_steps = n_steps
         self.n_modes = n_modes
         self.embed_dims = embed_dims

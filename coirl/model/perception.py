@@ -33,6 +33,7 @@ import torch
 import torchvision
 from torch import Tensor, nn
 from torchvision.ops import FrozenBatchNorm2d
+from coirl.config import UserError
 
 BACKBONES: tuple[str, ...] = ("swin_t", "resnet18", "resnet34", "resnet50", "small_cnn")
 _RESNET_CHANNELS = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
@@ -55,7 +56,7 @@ class BackboneWeightsError(FileNotFoundError):
 def imagenet_weights_url(backbone: str) -> str:
     """Download address of torchvision's ImageNet-1k weights of ``backbone``."""
     if backbone not in IMAGENET_WEIGHTS:
-        raise ValueError(f"model.backbone_weights={IMAGENET}: no ImageNet weights for backbone {backbone!r} "
+        raise UserError(f"model.backbone_weights={IMAGENET}: no ImageNet weights for backbone {backbone!r} "
                          f"(available for {', '.join(IMAGENET_WEIGHTS)}); use model.backbone_weights null")
     return torchvision.models.get_weight(IMAGENET_WEIGHTS[backbone]).url
 
@@ -281,7 +282,7 @@ class ImageEncoder(nn.Module):
         if in_frames < 1:
             raise ValueError(f"ImageEncoder: in_frames must be >= 1, got {in_frames}")
         if backbone not in BACKBONES:
-            raise ValueError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
+            raise UserError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
         path = resolve_backbone_weights(backbone, weights)  # before the (slow) build: errors come first
         if backbone == "swin_t":
             self.backbone: nn.Module = _SwinTrunk()

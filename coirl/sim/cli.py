@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coirl.cli import UserError, config_bases
+from coirl.config import UserError, config_bases
 from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
 from coirl.sim.metrics import COMFORT, summarise, scene_metrics
 from coirl.sim.planners import PLANNERS, Planner, cv_planner, expert_planner, mean_planner, model_planner
@@ -208,7 +208,7 @@ def scene_record(run: SceneRun, metrics: dict) -> dict:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    from coirl.datamodules.atomic import atomic_write_text
+    from coirl.atomic import atomic_write_text
 
     atomic_write_text(str(path), json.dumps(obj, indent=1))
 

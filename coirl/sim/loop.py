@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from coirl.config import UserError
 from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
 from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET, LIDAR_TRANSLATION
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
@@ -120,7 +121,7 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         renderer: a prebuilt :func:`scene_renderer` (else built here when needed).
     """
     if agents_mode not in AGENT_MODES:
-        raise ValueError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
+        raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
     if planner.needs_images and inputs is None:
         raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
     K, N = scene.keyframes, scene.n_steps

@@ -3,7 +3,7 @@
 
 ==============  =========================================================================
 model           the checkpoint's deployed actor: :class:`coirl.export.DeployedPlanner`,
-                the module's own ``perceive`` path on the simulator's batch
+                the module's own Planner on the simulator's batch
 expert          replays the expert's logged trajectory exactly (no tracker): the
                 simulator's own check (zero collisions, full compliance, progress 1)
 expert_tracked  the expert's logged future from the current pose, through the tracker
@@ -41,11 +41,11 @@ class Planner:
     replay: bool = False
 
 
-def model_planner(module, n_steps: int = 6) -> Planner:
+def model_planner(module) -> Planner:
     """The deployed actor of a :class:`coirl.module.CoIRLModule` (eval mode, no gradients)."""
     from coirl.export import DeployedPlanner
 
-    planner = DeployedPlanner(module).eval()
+    planner = DeployedPlanner(module.planner)
 
     def fn(ctx: dict) -> np.ndarray:
         b = ctx["batch"]

@@ -1,5 +1,5 @@
 # base: ../coirl.yaml
 # Causality table: CoIRL-AD (no mask).
-model:
-  il_mask: none
-  rl_mask: none
+causal_mask:
+  il: none
+  rl: none

@@ -1,30 +1,11 @@
 # base: ../coirl.yaml
-# Cross-city: train on singapore-*, validate and test on boston-seaport.
+# Cross-city (paper appendix, generalisation): train on the singapore-* scenes of the train split,
+# validate and test on every boston-seaport scene (split "all" = train + val, none trained on).
+# The competition keeps the paper's lambda_min = 1 (the release's coirl_generalization.py uses
+# 0.5: --competition.min_gap 0.5).
 data:
   train_cities: [singapore]
+  val_split: all
   val_cities: [boston]
+  test_split: all
   test_cities: [boston]
-# The release's cross-city config (coirl_generalization.py) lowers the competition's lambda_min to 0.5.
-trainer:
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        save_last: true
-        save_top_k: -1
-        every_n_train_steps: 1000
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: step
-    - class_path: coirl.callbacks.EMACritic
-      init_args:
-        decay: 0.9
-    - class_path: coirl.callbacks.Competition
-      init_args:
-        every_n_steps: 100
-        min_gap: 0.5
-        max_gap: 10.0
-        p: 0.5
-        score: release
-    - class_path: coirl.callbacks.CompetitionDiagnostics
-      init_args:
-        every_n_steps: 10

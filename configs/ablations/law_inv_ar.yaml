@@ -1,7 +1,4 @@
 # base: ../law.yaml
-# Causality table: LAW (inv. AR), the inverse causal mask set by the CausalMask callback.
-trainer:
-  callbacks+:
-    - class_path: coirl.callbacks.CausalMask
-      init_args:
-        il: inverse
+# Causality table: LAW (inv. AR), the inverse causal mask on LAW's one (IL) actor.
+causal_mask:
+  il: inverse

@@ -17,13 +17,9 @@ runs:
   - {name: CoIRL-AD w/o comp, config: configs/ablations/no_competition.yaml}
   - {name: CoIRL-AD w/o wm, config: configs/ablations/coirl_wo_wm.yaml}
   - {name: CoIRL-AD pg release, config: configs/coirl.yaml, args: [--model.pg_estimator, release]}
-  # train on the Singapore scenes of the train split, test on all 14 Boston scenes (none trained on)
-  - {name: LAW cross-city, config: configs/law.yaml,
-     args: [--data.train_cities, "[singapore]", --data.val_cities, "[boston]", --data.test_cities, "[boston]",
-            --data.val_split, all_boston, --data.test_split, all_boston]}
-  - {name: CoIRL-AD cross-city, config: configs/coirl.yaml,
-     args: [--data.train_cities, "[singapore]", --data.val_cities, "[boston]", --data.test_cities, "[boston]",
-            --data.val_split, all_boston, --data.test_split, all_boston]}
+  # train on the Singapore scenes of the train split, test on every Boston scene (none trained on)
+  - {name: LAW cross-city, config: configs/ablations/cross_city_law.yaml}
+  - {name: CoIRL-AD cross-city, config: configs/ablations/cross_city_coirl.yaml}
 longtail: {baseline: LAW, model: CoIRL-AD}
 notes: |
   Budget and world. The demo world (56 scenes: 39 trained on after 3 held out, 14 validation

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coirl.datamodules.atomic import atomic_write_bytes
+from coirl.atomic import atomic_write_bytes
 from coirl.datamodules.schema import CAMERAS
 
 TABLES: tuple[str, ...] = (

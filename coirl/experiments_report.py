@@ -14,7 +14,7 @@ import os
 import statistics
 from pathlib import Path
 
-from coirl.report import COLUMNS
+from coirl.callbacks.test_report import COLUMNS
 
 ACTOR_LABEL = {"il": "IL actor", "rl": "RL actor"}
 CONVERGED_PCT = 2.0  # the plan's budget rule: val L2 avg changes by less than 2 % over the last 20 %

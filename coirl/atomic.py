@@ -1,5 +1,6 @@
-"""Atomic file writes: a temporary file in the target's folder, then ``os.replace``, so a
-reader never sees a half-written cache, table, prediction file or report."""
+"""Atomic file writes, shared by the data tools, the callbacks, the reports and sim: a temporary
+file in the target's folder, then ``os.replace``, so a reader never sees a half-written cache,
+table, prediction file or report."""
 
 from __future__ import annotations
 

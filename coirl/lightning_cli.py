@@ -1,0 +1,150 @@
+"""``coirl fit|validate|test|predict``: LightningCLI (parser_mode omegaconf) over
+:class:`~coirl.module.CoIRLModule` and :class:`~coirl.datamodules.NuScenesDataModule`.
+
+Beside ``model:``, ``data:`` and ``trainer:``, a config has one group per CoIRL-AD callback, so
+that an overlay changes one value without restating the callback list:
+
+==============  ==========================================  =================================
+group           callback                                    default
+==============  ==========================================  =================================
+causal_mask     :class:`coirl.callbacks.CausalMask`         il none, rl inverse
+ema_critic      :class:`coirl.callbacks.EMACritic`          decay 0.9 (inert without a critic)
+competition     :class:`coirl.callbacks.Competition`        mode exchange (inert with one actor)
+diagnostics     :class:`coirl.callbacks.CompetitionDiagnostics`  every 10 iterations
+==============  ==========================================  =================================
+
+Linked options (set the source, never the target): ``causal_mask.il`` / ``causal_mask.rl`` ->
+``model.il_mask`` / ``model.rl_mask`` (the actors are built with their masks), and
+``data.num_past_frames`` -> ``model.num_past_frames`` (the model reads the frames the data loads).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+from lightning.pytorch.cli import LightningCLI
+
+from coirl.callbacks import CausalMask, Competition, CompetitionDiagnostics, EMACritic
+from coirl.config import UserError
+from coirl.datamodules import NuScenesDataModule
+from coirl.module import CoIRLModule
+
+CALLBACK_GROUPS = {"causal_mask": CausalMask, "ema_critic": EMACritic, "competition": Competition,
+                   "diagnostics": CompetitionDiagnostics}  # in this order after trainer.callbacks
+LINKS = (("causal_mask.il", "model.il_mask"), ("causal_mask.rl", "model.rl_mask"),
+         ("data.num_past_frames", "model.num_past_frames"))
+
+
+# Library messages that say nothing about the user's run, silenced by message (no library warning
+# is printed with a code example). Each: (regex, category, why harmless).
+QUIET_WARNINGS: tuple[tuple[str, type[Warning], str], ...] = (
+    (r"'set_vital' is deprecated", UserWarning,
+     "torchdata's StatefulDataLoader calls a torch telemetry API that torch deprecated; the "
+     "warning prints that library's source line and has no effect on loading"),
+    (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning,
+     "Lightning's own pytree helper uses a torch class torch deprecated; nothing the user can change"),
+)
+# Lightning's advertisements, logged at INFO on every run: not about the run.
+QUIET_LOG_PREFIXES: tuple[str, ...] = ("\N{ELECTRIC LIGHT BULB} Tip:",)
+
+
+def quiet_libraries() -> None:
+    """Install the filters of :data:`QUIET_WARNINGS` and :data:`QUIET_LOG_PREFIXES` (idempotent)."""
+    import logging
+    import warnings
+
+    for regex, category, _why in QUIET_WARNINGS:
+        warnings.filterwarnings("ignore", message=regex, category=category)
+    log = logging.getLogger("lightning.pytorch.utilities.rank_zero")  # where rank_zero_info logs
+    if not any(isinstance(f, DropPrefixes) for f in log.filters):
+        log.addFilter(DropPrefixes(QUIET_LOG_PREFIXES))
+
+
+class DropPrefixes:
+    """A logging filter that drops the records whose message starts with one of ``prefixes``."""
+
+    def __init__(self, prefixes: tuple[str, ...]) -> None:
+        self.prefixes = prefixes
+
+    def filter(self, record) -> bool:
+        return not str(record.getMessage()).startswith(self.prefixes)
+
+
+class CoIRLCLI(LightningCLI):
+    """LightningCLI with the callback groups, the links, ``--test_after_fit`` and ``--num_threads``."""
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
+        parser.add_argument("--num_threads", type=Optional[int], default=None,
+                            help="torch intra-op CPU threads (torch.set_num_threads); null: torch's default, one "
+                                 "per core. 1 avoids OpenMP threads spinning against other processes on shared cores")
+        for key, callback in CALLBACK_GROUPS.items():
+            parser.add_lightning_class_args(callback, key)
+        for source, target in LINKS:
+            parser.link_arguments(source, target, apply_on="parse")
+
+    def parse_arguments(self, parser, args) -> None:
+        """Parse, then check the inputs before anything is built or printed (one error line).
+
+        ``coirl test`` prints our results table only: Lightning's metric box (``verbose``) repeats
+        it as 40 unsorted lines; ``--verbose true`` brings it back."""
+        parser.set_defaults({"test.verbose": False})
+        self.config = parser.parse_args(args)
+        cfg = self.config[self.config.subcommand] if self.config.get("subcommand") else self.config
+        check_inputs(cfg)
+        set_threads(cfg.get("num_threads"))
+
+    def after_fit(self) -> None:
+        if self.config[self.subcommand].get("test_after_fit"):  # our table only, as `coirl test`
+            self.trainer.test(self.model, datamodule=self.datamodule, verbose=False)
+
+
+def lightning_main(argv: list[str]) -> CoIRLCLI:
+    """Run a Lightning subcommand with ``argv`` (the ``# base:`` chains already expanded)."""
+    quiet_libraries()
+    return CoIRLCLI(CoIRLModule, NuScenesDataModule, args=argv,
+                    parser_kwargs={"parser_mode": "omegaconf", "exit_on_error": False},
+                    save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False)
+
+
+def set_threads(n: int | None) -> None:
+    """``--num_threads``: torch's intra-op threads for this process (None: leave torch's default).
+
+    Measured on 2 shared cores (benchmarks/step_time.py --sizes demo): with other processes
+    running, the default 2 OpenMP threads spin-wait for each other and a demo step took 6-7x
+    longer than with 1 thread.
+    """
+    if n is None:
+        return
+    if n < 1:
+        raise UserError(f"--num_threads must be >= 1 or null, got {n}")
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def check_inputs(cfg) -> None:
+    """Fail before anything is built (one error line): missing checkpoint, backbone weights
+    not available, dataroot without data.
+
+    With a checkpoint file the backbone starts from random weights (``backbone_weights``
+    set to null): the checkpoint's weights replace them, so testing or resuming needs no
+    ImageNet download.
+    """
+    ckpt = cfg.get("ckpt_path")
+    if ckpt and ckpt not in ("last", "best", "hpc", "registry") and not os.path.isfile(ckpt):
+        raise UserError(f"checkpoint not found: {ckpt} (--ckpt_path)")
+    model = cfg.get("model")
+    if model is not None and "backbone_weights" in model:
+        if ckpt and os.path.isfile(ckpt):
+            model.backbone_weights = None
+        else:
+            from coirl.model.perception import resolve_backbone_weights
+
+            resolve_backbone_weights(model.get("backbone"), model.get("backbone_weights"))
+    data = cfg.get("data")
+    if data is not None and not data.get("synthesize"):
+        from coirl.datamodules.prepare import validate_dataroot
+
+        validate_dataroot(data.get("dataroot"), data.get("version"))
