@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from coirl.rewards.geometry import box_corners  # noqa: E402
+from coirl.geometry import box_corners  # noqa: E402
 
 COLOURS = {"il": "tab:blue", "rl": "tab:red", "const_vel": "tab:gray", "mean_cmd": "tab:olive"}
 
@@ -25,7 +25,7 @@ def bev_figure(batch: dict, plans: dict[str, torch.Tensor], index: int = 0, exte
     valid = batch["agent_valid"][index].cpu()
     boxes = batch["agent_boxes"][index][valid].cpu()
     if len(boxes):
-        corners = box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]).numpy()
+        corners = box_corners(boxes[:, 0], boxes[:, 1], boxes[:, 4], boxes[:, 2], boxes[:, 3]).numpy()
         for c in corners:
             ax.fill(c[:, 0], c[:, 1], color="tab:orange", alpha=0.8)
         fut = batch["agent_fut_boxes"][index][valid].cpu()

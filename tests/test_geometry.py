@@ -1,4 +1,4 @@
-"""Box geometry: corners, SAT overlap (cross-checked with python-fcl), ego boxes, BEV look-ups."""
+"""coirl.geometry: corners, SAT overlaps (cross-checked with python-fcl), ego boxes, BEV look-ups, agent masks."""
 
 from __future__ import annotations
 
@@ -6,17 +6,12 @@ import math
 
 import torch
 
-from coirl.rewards import (
-    RewardConfig,
-    box_corners,
-    box_sample_points,
-    boxes_overlap,
-    boxes_overlap_fcl,
-    compute_rewards,
-    ego_boxes_from_plan,
-    plan_headings,
-    points_in_bev,
-)
+import numpy as np
+import pytest
+
+from coirl.geometry import (agent_mask, box_corners, box_sample_points, boxes_overlap, ego_boxes_from_plan, plan_headings,
+                            points_in_bev, quads_overlap)
+from coirl.rewards import RewardConfig, boxes_overlap_fcl, compute_rewards
 
 PI2 = math.pi / 2
 
@@ -40,9 +35,61 @@ def _one_agent_batch(agent_box: torch.Tensor, n: int = 6, drivable: torch.Tensor
 
 
 def test_box_corners_values():
-    c = box_corners(torch.tensor([1.0, 2.0]), torch.tensor(4.0), torch.tensor(2.0), torch.tensor(PI2))
+    c = box_corners(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(PI2), torch.tensor(4.0), torch.tensor(2.0))
     expected = torch.tensor([[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]])  # FL, RL, RR, FR of a +y heading box
     assert torch.allclose(c, expected, atol=1e-6)
+
+
+def test_box_corners_numpy_and_torch_are_one_function():
+    """numpy in, float64 numpy out; torch in, torch out of its dtype; the same corners, with broadcasting."""
+    c = box_corners(1.0, 2.0, PI2, 4.0, 2.0)
+    assert isinstance(c, np.ndarray) and c.dtype == np.float64 and c.shape == (4, 2)
+    np.testing.assert_allclose(c, [[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], atol=1e-12)
+    g = torch.Generator().manual_seed(0)
+    boxes = _random_boxes(50, g, 10.0)
+    x, y, l, w, yaw = boxes.unbind(-1)
+    t64 = box_corners(x, y, yaw, l, w)
+    assert t64.dtype == torch.float64 and t64.shape == (50, 4, 2)
+    n64 = box_corners(x.numpy(), y.numpy(), yaw.numpy(), l.numpy(), w.numpy())
+    np.testing.assert_allclose(t64.numpy(), n64, rtol=0, atol=1e-12)
+    assert box_corners(x.float(), y.float(), yaw.float(), l.float(), w.float()).dtype == torch.float32
+    # scalar sizes broadcast against [T] poses (the world's and sim's use)
+    many = box_corners(x.numpy(), y.numpy(), yaw.numpy(), 4.084, 1.85)
+    np.testing.assert_array_equal(many[7], box_corners(float(x[7]), float(y[7]), float(yaw[7]), 4.084, 1.85))
+    # corner i's distance from the centre is half the diagonal
+    np.testing.assert_allclose(np.hypot(*(many - np.stack([x.numpy(), y.numpy()], -1)[:, None]).transpose(2, 0, 1)),
+                               0.5 * math.hypot(4.084, 1.85), atol=1e-12)
+
+
+def test_quads_overlap_agrees_with_boxes_overlap_and_takes_a_margin():
+    g = torch.Generator().manual_seed(7)
+    a, b = _random_boxes(4000, g, 5.0), _random_boxes(4000, g, 5.0)
+    qa = box_corners(*(a[:, k].numpy() for k in (0, 1, 4, 2, 3)))
+    qb = box_corners(*(b[:, k].numpy() for k in (0, 1, 4, 2, 3)))
+    quad = quads_overlap(qa, qb)
+    assert 0.1 < quad.mean() < 0.5
+    assert np.array_equal(quad, boxes_overlap(a, b, eps=0.0).numpy())
+    unit = box_corners(0.0, 0.0, 0.0, 2.0, 2.0)
+    right = box_corners(2.05, 0.0, 0.0, 2.0, 2.0)  # 5 cm gap
+    assert not quads_overlap(unit, right) and quads_overlap(unit, right, margin=0.06)
+    assert quads_overlap(unit, box_corners(2.0, 0.0, 0.0, 2.0, 2.0))  # touching overlaps
+
+
+def test_agent_mask_sets():
+    """metric: vehicles and humans of the evaluation set; vehicle_human: every vehicle and human; all: every agent;
+    always only existing agents at steps with a box."""
+    b = {"agent_valid": torch.tensor([[True, True, True, True, False]]),
+         "agent_cls": torch.tensor([[0, 1, 2, 0, 0]]),  # car, pedestrian, cone, car (outside), padding
+         "agent_eval_mask": torch.tensor([[True, True, True, False, True]]),
+         "agent_fut_masks": torch.tensor([[[1.0, 0.0]] * 5])}
+    assert agent_mask(b, "metric")[0, :, 0].tolist() == [True, True, False, False, False]
+    assert agent_mask(b, "vehicle_human")[0, :, 0].tolist() == [True, True, False, True, False]
+    assert agent_mask(b, "all")[0, :, 0].tolist() == [True, True, True, True, False]
+    assert not agent_mask(b, "all")[..., 1].any()  # no box at step 2
+    with pytest.raises(KeyError, match="agent_eval_mask"):
+        agent_mask({k: v for k, v in b.items() if k != "agent_eval_mask"}, "metric")
+    with pytest.raises(ValueError, match="vehicle_human"):
+        agent_mask(b, "cars")
 
 
 def test_overlap_head_on_gap_touching_rotated():

@@ -1,10 +1,10 @@
-"""Open-loop planning metrics: L2 and collision rate at 1/2/3 s (REFERENCE section 3).
+"""Open-loop planning metrics: L2 and collision rate at 1/2/3 s (the VAD / ST-P3 evaluation protocol).
 
 Two collision protocols:
 
 - ``"raster"`` (default, comparable with published numbers): the ST-P3 / VAD
   BEV raster check of :mod:`coirl.metrics.raster`, on CPU / numpy.
-- ``"exact"``: exact oriented-box SAT (:func:`coirl.rewards.geometry.boxes_overlap`)
+- ``"exact"``: exact oriented-box SAT (:func:`coirl.geometry.boxes_overlap`)
   of the metric's ego box (4.084 x 1.85 m, centre 0.5 m ahead of the waypoint,
   *unrotated*: yaw = pi / 2, like the raster's box) against the same agent
   boxes, on the input's device.
@@ -23,9 +23,8 @@ import torchmetrics
 from torch import Tensor
 
 from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
-from coirl.rewards.geometry import (EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, boxes_overlap, ego_boxes_from_plan,
-                                   position_errors)
-from coirl.rewards.terms import agent_mask
+from coirl.geometry import (EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, boxes_overlap, ego_boxes_from_plan,
+                            position_errors)
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3)
 STEPS_PER_S: int = 2
@@ -36,7 +35,7 @@ _AVERAGINGS = ("stp3", "uniad")
 
 def eval_agent_mask(batch: dict) -> Tensor:
     """``bool [B, A, n]``: the agents the collision metric uses, per future step
-    (:func:`coirl.rewards.terms.agent_mask` ``"metric"``, shared with the reward)."""
+    (:func:`coirl.geometry.agent_mask` ``"metric"``, shared with the reward)."""
     for key in ("agent_eval_mask", "agent_valid", "agent_cls", "agent_fut_masks", "agent_fut_boxes"):
         if key not in batch:
             raise KeyError(f"planning metrics: batch is missing {key!r} (see coirl.datamodules.schema)")

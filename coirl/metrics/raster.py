@@ -1,7 +1,7 @@
-"""The ST-P3 / VAD raster collision check, reproduced cell by cell (REFERENCE section 3).
+"""The ST-P3 / VAD raster collision check, reproduced cell by cell (the VAD / ST-P3 evaluation protocol).
 
 Published collision rates depend on this quantisation, so it is kept apart
-from the exact geometry in :mod:`coirl.rewards.geometry`.  CPU / numpy.
+from the exact geometry in :mod:`coirl.geometry`.  CPU / numpy.
 
 What is reproduced, exactly:
 
@@ -49,6 +49,7 @@ import math
 import numpy as np
 
 from coirl.datamodules.schema import BEV_SIZE
+from coirl.geometry import EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH
 
 _FOOTPRINT_BX: float = 49.75  # -bx of the ST-P3 grid (cell centre of the first cell, negated)
 _FOOTPRINT_DX: float = 0.5
@@ -264,7 +265,8 @@ def skimage_polygon(r: np.ndarray, c: np.ndarray, shape: tuple[int, int] | None 
     return rows[keep].astype(np.intp), cols[keep].astype(np.intp)
 
 
-def ego_footprint_cells(length: float = 4.084, width: float = 1.85, forward_offset: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def ego_footprint_cells(length: float = EGO_LENGTH, width: float = EGO_WIDTH,
+                        forward_offset: float = EGO_FORWARD_OFFSET) -> tuple[np.ndarray, np.ndarray]:
     """The ST-P3 ego footprint cells ``(rr, cc)`` at the origin (rows from forward, columns from lateral)."""
     fwd = np.array([-length / 2 + forward_offset, length / 2 + forward_offset, length / 2 + forward_offset, -length / 2 + forward_offset])
     lat = np.array([width / 2, width / 2, -width / 2, -width / 2])

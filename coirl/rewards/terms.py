@@ -1,6 +1,7 @@
-"""Per-step rewards of sampled trajectories and the actors' competition score.
+"""Per-step rewards of sampled trajectories (paper section 3.3, eq. 3.3) and the actors' competition score.
 
-Reward of step t (REFERENCE section 2, **Decision**; paper section 3.3, eq. 3.3):
+Reward of step t (the project's decision: exact box overlap and a map term where the
+authors' release uses the ST-P3 raster check and a range box):
 
     r_t = imitation_t x collision_t x map_t x range_t x ego_fut_masks_t
 
@@ -40,11 +41,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE
-from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev, position_errors
+from coirl.geometry import (COLLISION_AGENTS, EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, box_sample_points,
+                            boxes_overlap, ego_boxes_from_plan, points_in_bev, position_errors)
 
 _BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
-COLLISION_AGENTS: tuple[str, ...] = ("metric", "vehicle_human", "all")
 COMPETITION_SCORES: tuple[str, ...] = ("release", "reward", "l2")
 
 
@@ -66,9 +66,9 @@ class RewardConfig:
     range_steps: int = 4
     ignore_expert_collisions: bool = True
     ignore_expert_off_road: bool = True  # map term 1 where the expert's box leaves the drivable area
-    ego_length: float = 4.084
-    ego_width: float = 1.85
-    ego_forward_offset: float = 0.5
+    ego_length: float = EGO_LENGTH
+    ego_width: float = EGO_WIDTH
+    ego_forward_offset: float = EGO_FORWARD_OFFSET
     backend: str = "torch"  # "torch" (batched) or "fcl" (python-fcl reference loop, CPU, slow)
 
     def __post_init__(self) -> None:
@@ -108,7 +108,7 @@ def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Ten
 
     Each 2D box becomes an ``fcl.Box(length, width, 2 m)`` at z = 1 m rotated
     about z by its yaw; fcl counts touching boxes as colliding, like
-    :func:`coirl.rewards.geometry.boxes_overlap`.  One fcl object is built per
+    :func:`coirl.geometry.boxes_overlap`.  One fcl object is built per
     input box (not per pair), then ``fcl.collide`` runs on every broadcast pair.
 
     Args:
@@ -135,32 +135,6 @@ def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Ten
         if on:
             out[k] = fcl.collide(objs_a[i], objs_b[j], request, fcl.CollisionResult()) > 0
     return torch.tensor(out, dtype=torch.bool, device=a.device).reshape(shape)
-
-
-def agent_mask(batch: dict, agents: str = "metric") -> Tensor:
-    """``bool [B, A, n]``: the agents, and their future steps, that a collision check uses.
-
-    Always: the agent exists (``agent_valid``) and has a box at step t
-    (``agent_fut_masks``).  ``agents``:
-
-    - ``"metric"``: the planning metric's agents (REFERENCE section 3):
-      ``agent_eval_mask`` (lidar + radar points > 0, centre within the
-      15 x 30 m evaluation range at T) and class vehicle or human.  The
-      release's reward and competition score use the same set.
-    - ``"vehicle_human"``: every vehicle and human, no range or points filter.
-    - ``"all"``: every agent, barriers and cones included.
-    """
-    if agents not in COLLISION_AGENTS:
-        raise ValueError(f"agent_mask: agents (RewardConfig.collision_agents) must be one of {COLLISION_AGENTS}, got {agents!r}")
-    keys = ("agent_valid", "agent_fut_masks") + {"metric": ("agent_cls", "agent_eval_mask"), "vehicle_human": ("agent_cls",), "all": ()}[agents]
-    _require(batch, keys, f"agent_mask(agents={agents!r})")
-    keep = batch["agent_valid"].bool()
-    if agents != "all":
-        cls = batch["agent_cls"]
-        keep = keep & ((cls == AGENT_VEHICLE) | (cls == AGENT_HUMAN))
-    if agents == "metric":
-        keep = keep & batch["agent_eval_mask"].bool()
-    return keep[..., None] & (batch["agent_fut_masks"] > 0)
 
 
 def collision_flags(ego_boxes: Tensor, agent_boxes: Tensor, agent_valid: Tensor, backend: str = "torch") -> Tensor:

@@ -20,9 +20,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from coirl.datamodules.synth.expert import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 from coirl.datamodules.synth.traffic import DT, Traj, drive
 from coirl.datamodules.synth.world import Path
+from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 
 REACT_HORIZON_S = 4.0  # s, look-ahead of the reactive agents' re-planning (the world yields 6 s ahead; 4 s costs 2/3)
 REACT_RANGE = 40.0  # m: a vehicle farther from the ego than this plus both speeds x the horizon keeps its log

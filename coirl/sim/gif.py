@@ -15,8 +15,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from coirl.datamodules.synth.expert import EGO_LENGTH, EGO_WIDTH
-from coirl.datamodules.synth.traffic import box_corners, boxes_overlap
+from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 from coirl.sim.frames import centre_from_rear
 from coirl.sim.loop import SceneRun
 from coirl.sim.render import SceneRenderer
@@ -73,7 +72,7 @@ def bev_frame(run: SceneRun, sr: SceneRenderer, tick: int) -> np.ndarray:
     poly(box_corners(e.x[t], e.y[t], e.yaw[t], EGO_LENGTH, EGO_WIDTH), (255, 255, 0), fill=False)
     cx, cy = centre_from_rear(*pose[:3])
     eb = box_corners(cx, cy, pose[2], EGO_LENGTH, EGO_WIDTH)
-    hit = tr.n_agents > 0 and bool((boxes_overlap(eb[None], box_corners(tr.x[:, t], tr.y[:, t], tr.yaw[:, t],
+    hit = tr.n_agents > 0 and bool((quads_overlap(eb[None], box_corners(tr.x[:, t], tr.y[:, t], tr.yaw[:, t],
                                                                          tr.size[:, 0], tr.size[:, 1]))
                                     & tr.present[:, t]).any())
     poly(eb, (60, 60, 255) if hit else (255, 255, 255))

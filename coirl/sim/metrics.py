@@ -2,7 +2,7 @@
 
 All terms are evaluated at 10 Hz over the closed-loop steps ``t0..t_end`` on the ego box
 (``EGO_LENGTH x EGO_WIDTH``, centred ``EGO_BOX_OFFSET`` ahead of the rear axle) and the agents'
-boxes (separating-axis overlap, :func:`coirl.datamodules.synth.traffic.boxes_overlap`, the test
+boxes (separating-axis overlap, :func:`coirl.geometry.quads_overlap`, the test
 the world's expert passes).
 
 ==============  ========================================================================
@@ -24,8 +24,8 @@ import math
 import numpy as np
 import shapely
 
-from coirl.datamodules.synth.expert import EGO_LENGTH, EGO_WIDTH
-from coirl.datamodules.synth.traffic import DT, box_corners, boxes_overlap
+from coirl.datamodules.synth.traffic import DT
+from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 from coirl.sim.frames import path_arclength
 from coirl.sim.loop import SceneRun
 
@@ -64,7 +64,7 @@ def collisions(run: SceneRun) -> list[dict]:
     if tr.n_agents == 0:
         return []
     ab = box_corners(tr.x[:, sl], tr.y[:, sl], tr.yaw[:, sl], tr.size[:, 0:1], tr.size[:, 1:2])
-    hit = boxes_overlap(eb[None], ab) & tr.present[:, sl]
+    hit = quads_overlap(eb[None], ab) & tr.present[:, sl]
     out = []
     for a in np.flatnonzero(hit.any(1)):
         n = int(np.argmax(hit[a]))
@@ -123,9 +123,9 @@ def ttc_violations(run: SceneRun) -> np.ndarray:
     fy = ay[..., None] + av[..., None] * tau * np.sin(ayaw)[..., None]
     fyaw = np.broadcast_to(ayaw[..., None], fx.shape)
     af = box_corners(fx, fy, fyaw, tr.size[:, 0, None, None], tr.size[:, 1, None, None])  # [A, T, k, 4, 2]
-    future = boxes_overlap(ef[None], af).any(-1)  # [A, T]
+    future = quads_overlap(ef[None], af).any(-1)  # [A, T]
     ab = box_corners(ax, ay, ayaw, tr.size[:, 0:1], tr.size[:, 1:2])
-    now = boxes_overlap(eb[None], ab)
+    now = quads_overlap(eb[None], ab)
     u = (ax - cx) * np.cos(yaw) + (ay - cy) * np.sin(yaw)
     relevant = tr.present[:, sl] & ~now & (u >= -EGO_LENGTH / 2)
     return (future & relevant).any(0) & (v >= STOPPED_SPEED)

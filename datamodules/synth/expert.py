@@ -6,7 +6,7 @@ road's speed limit and the curve envelope, follows leaders with IDM, and
 yields (stops before the conflict point) to pedestrians on crossings and to
 vehicles that will cross its corridor (:func:`coirl.datamodules.synth.traffic.drive`).
 
-The ego box is the evaluation protocol's 4.084 m x 1.85 m (REFERENCE s.3),
+The ego box is the evaluation protocol's 4.084 m x 1.85 m (:data:`coirl.geometry.EGO_LENGTH`, ``EGO_WIDTH``),
 centred :data:`~coirl.datamodules.synth.cameras.EGO_BOX_OFFSET` m ahead of the
 ego-frame origin; the simulated state is that box centre.
 """
@@ -16,10 +16,9 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from coirl.datamodules.synth.traffic import DT, Mover, Traj, box_corners, boxes_overlap
+from coirl.datamodules.synth.traffic import DT, Mover, Traj
 from coirl.datamodules.synth.world import Path
-
-EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.56
+from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 
 
 class ExpertError(RuntimeError):
@@ -62,7 +61,7 @@ def verify_expert(ego: Traj, agents: list[Traj], drivable, every: int = 1) -> li
     problems = []
     for k, a in enumerate(agents):
         ab = box_corners(a.x[idx], a.y[idx], a.yaw[idx], a.size[0], a.size[1])
-        hit = boxes_overlap(eb, ab) & a.present[idx]
+        hit = quads_overlap(eb, ab) & a.present[idx]
         if hit.any():
             t = int(idx[np.argmax(hit)])
             problems.append(f"ego overlaps agent {k} at t={t * DT:.1f}s")

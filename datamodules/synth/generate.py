@@ -27,15 +27,14 @@ from pyquaternion import Quaternion
 
 from coirl.datamodules.synth.cameras import (
     CLASS_COLOURS, EGO_BOX_OFFSET, LIDAR_ROTATION, LIDAR_TRANSLATION, BevRaster, Renderer, camera_rig)
-from coirl.datamodules.synth.expert import (
-    EGO_LENGTH, EGO_WIDTH, ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert)
-from coirl.datamodules.synth.traffic import (
-    DT, SIZES, Mover, Traj, box_corners, boxes_overlap, drive, simulate)
+from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert
+from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
     CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
 from coirl.datamodules.synth.writer import (
     CAMERA_CHANNELS, LIDAR_CHANNEL, LOCATIONS, TABLES, MapBuilder, NuScenesWriter, replace_dir,
     write_map_expansion)
+from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 
 # Bumped whenever the generator's output changes for the same preset and seed; written to
 # synth_meta.json, and a dataroot holding an older world is re-synthesised by the DataModule.
@@ -147,7 +146,7 @@ class _Spawner:
 
     def free(self, x, y, yaw, L, W, margin_l=4.0, margin_w=0.4) -> bool:
         b = box_corners(x, y, yaw, L + margin_l, W + margin_w)
-        return not any(bool(boxes_overlap(b, o)) for o in self.boxes)
+        return not any(bool(quads_overlap(b, o)) for o in self.boxes)
 
     def take(self, x, y, yaw, L, W) -> None:
         self.boxes.append(box_corners(x, y, yaw, L, W))

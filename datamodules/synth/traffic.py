@@ -240,31 +240,3 @@ def simulate(movers: list[Mover], n: int) -> list[Traj]:
         else:
             trajs.append(drive(m, trajs, n))
     return trajs
-
-
-# ----------------------------------------------------------------------------- box geometry
-
-
-def box_corners(x, y, yaw, length, width) -> np.ndarray:
-    """Corners [..., 4, 2] of oriented boxes (counter-clockwise, length along ``yaw``)."""
-    x, y, yaw, hl, hw = np.broadcast_arrays(*(np.asarray(a, float) for a in (x, y, yaw)),
-                                            np.asarray(length, float) / 2, np.asarray(width, float) / 2)
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    u = hl[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
-    v = hw[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
-    return np.stack([x[..., None] + c * u - s * v, y[..., None] + s * u + c * v], axis=-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Separating-axis test for convex quads ``a``, ``b`` [..., 4, 2] -> bool [...]."""
-    sep = np.zeros(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), bool)
-    for poly in (a, b):
-        e = np.roll(poly, -1, axis=-2) - poly
-        axes = np.stack([-e[..., 1], e[..., 0]], axis=-1)
-        axes = axes / np.maximum(np.linalg.norm(axes, axis=-1, keepdims=True), 1e-9)
-        for k in range(4):
-            ax = axes[..., k:k + 1, :]
-            pa = (a * ax).sum(-1)
-            pb = (b * ax).sum(-1)
-            sep |= (pa.max(-1) + margin < pb.min(-1)) | (pb.max(-1) + margin < pa.min(-1))
-    return ~sep

@@ -1,18 +1,28 @@
-"""Batched 2D box geometry shared by the rewards and the planning metrics.
+"""Ego size, boxes and agent masks: the one geometry of rewards, metrics, world and sim.
 
-Pure torch, device-agnostic, float32, no Python loops over batch dimensions.
+Rewards (:mod:`coirl.rewards`), planning metrics (:mod:`coirl.metrics`), the synthetic
+world (:mod:`coirl.datamodules.synth`) and the closed loop (:mod:`coirl.sim`) all take the ego
+footprint, the box corners, the overlap tests and the collision agents from here.
 
 Frame and box convention (``coirl.datamodules.schema``): the current keyframe's
 lidar frame, x right, y forward, metres.  A box is ``(x, y, length, width, yaw)``
 with ``yaw`` the angle of the length axis from +x, counter-clockwise, so a box
-heading straight ahead has ``yaw = pi / 2``.
+heading straight ahead has ``yaw = pi / 2``.  The world and sim use the same
+convention in global coordinates.
 
-Touching policy of :func:`boxes_overlap`: boxes are closed sets, so touching
-boxes (a separating gap of exactly 0) *overlap*, as in python-fcl; a gap larger
-than :data:`OVERLAP_EPS` (1e-6 m, about the float32 spacing at 10 m, so
-"touching" means "within float32 rounding") separates them.  A 5 cm gap is
-always "no overlap".  Cross-checked against python-fcl on random and
-near-touching pairs (gaps down to 0.1 mm): identical answers.
+Two overlap tests, for two kinds of callers:
+
+- :func:`boxes_overlap` (torch, batched, float32, device-agnostic, no Python
+  loops over batch dimensions) on ``[..., 5]`` boxes: rewards and metrics.
+  Touching policy: boxes are closed sets, so touching boxes (a separating gap of
+  exactly 0) *overlap*, as in python-fcl; a gap larger than :data:`OVERLAP_EPS`
+  (1e-6 m, about the float32 spacing at 10 m, so "touching" means "within float32
+  rounding") separates them.  A 5 cm gap is always "no overlap".  Cross-checked
+  against python-fcl on random and near-touching pairs (gaps down to 0.1 mm):
+  identical answers.
+- :func:`quads_overlap` (numpy, float64) on corner arrays ``[..., 4, 2]`` of
+  :func:`box_corners`, with an optional margin: the world's spawner and expert
+  checks, and the closed-loop metrics that hold the expert to the same test.
 
 The ST-P3 raster collision check of the metrics (OpenCV 4.7 / scikit-image
 semantics, numpy, CPU) lives in :mod:`coirl.metrics.raster`; it is a protocol, not
@@ -23,43 +33,78 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from coirl.datamodules.schema import BEV_RANGE, BEV_RES, BEV_SIZE
+from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE, BEV_RANGE, BEV_RES, BEV_SIZE
 
 #: Separating-axis tolerance in metres: the boxes are disjoint iff the gap on
 #: some axis exceeds this value.
 OVERLAP_EPS: float = 1e-6
 
-#: nuScenes ego footprint used by VAD / ST-P3 (REFERENCE section 3).
+#: nuScenes ego footprint (Renault Zoe) of the VAD / ST-P3 evaluation protocol, metres.
 EGO_LENGTH: float = 4.084
 EGO_WIDTH: float = 1.85
+#: The ego box's centre lies this far ahead of the LIDAR_TOP origin (the protocol's 0.5 m).
 EGO_FORWARD_OFFSET: float = 0.5
+#: The ego's height (the synthetic world's cuboid; the protocols are 2D).
+EGO_HEIGHT: float = 1.56
+
+#: Which agents a collision check uses (:func:`agent_mask`).
+COLLISION_AGENTS: tuple[str, ...] = ("metric", "vehicle_human", "all")
 
 
-def box_corners(center: Tensor, length: Tensor, width: Tensor, yaw: Tensor) -> Tensor:
-    """Corners of oriented rectangles, counter-clockwise.
+def box_corners(x, y, yaw, length, width):
+    """Corners of oriented rectangles, counter-clockwise; torch in, torch out, else numpy.
 
     Args:
-        center: ``[..., 2]`` box centres ``(x, y)``.
-        length: ``[...]`` extent along the yaw axis.
-        width: ``[...]`` extent across it.
-        yaw: ``[...]`` angle of the length axis from +x, radians.
+        x, y: box centres, ``[...]`` (broadcastable with the others, scalars too).
+        yaw: angle of the length axis from +x, radians.
+        length: extent along the yaw axis; width: extent across it.
 
     Returns:
         ``[..., 4, 2]`` corners in the order front-left, rear-left, rear-right,
-        front-right (front = +length direction, left = +width direction).
+        front-right (front = +length direction, left = +width direction): a
+        ``Tensor`` (the first tensor argument's dtype and device) if any argument
+        is one, else a float64 ``np.ndarray``.
     """
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    hl, hw = 0.5 * length, 0.5 * width
-    sign_l = center.new_tensor([1.0, -1.0, -1.0, 1.0])
-    sign_w = center.new_tensor([1.0, 1.0, -1.0, -1.0])
-    lx = hl[..., None] * sign_l  # [..., 4] offsets along the length axis
-    wy = hw[..., None] * sign_w  # [..., 4] offsets along the width axis
-    x = center[..., None, 0] + lx * c[..., None] - wy * s[..., None]
-    y = center[..., None, 1] + lx * s[..., None] + wy * c[..., None]
-    return torch.stack([x, y], dim=-1)
+    args = (x, y, yaw, length, width)
+    ref = next((a for a in args if isinstance(a, Tensor)), None)
+    if ref is not None:
+        x, y, yaw, length, width = torch.broadcast_tensors(
+            *(torch.as_tensor(a, dtype=ref.dtype, device=ref.device) for a in args))
+        sign_l, sign_w = ref.new_tensor([1.0, -1.0, -1.0, 1.0]), ref.new_tensor([1.0, 1.0, -1.0, -1.0])
+        stack = torch.stack
+    else:
+        x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(a, float) for a in args))
+        sign_l, sign_w = np.array([1.0, -1.0, -1.0, 1.0]), np.array([1.0, 1.0, -1.0, -1.0])
+        stack = np.stack
+    c, s = (yaw.cos(), yaw.sin()) if ref is not None else (np.cos(yaw), np.sin(yaw))
+    c, s = c[..., None], s[..., None]
+    u = (length / 2)[..., None] * sign_l  # [..., 4] offsets along the length axis
+    v = (width / 2)[..., None] * sign_w  # [..., 4] offsets along the width axis
+    return stack([x[..., None] + c * u - s * v, y[..., None] + s * u + c * v], -1)
+
+
+def quads_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Separating-axis test for convex quads ``a``, ``b`` ``[..., 4, 2]`` (numpy) -> bool ``[...]``.
+
+    The quads overlap unless their projections on one of the 8 edge normals are
+    more than ``margin`` apart (so touching quads overlap; ``margin > 0`` also
+    lets quads up to that gap count as overlapping).
+    """
+    sep = np.zeros(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), bool)
+    for poly in (a, b):
+        e = np.roll(poly, -1, axis=-2) - poly
+        axes = np.stack([-e[..., 1], e[..., 0]], axis=-1)
+        axes = axes / np.maximum(np.linalg.norm(axes, axis=-1, keepdims=True), 1e-9)
+        for k in range(4):
+            ax = axes[..., k:k + 1, :]
+            pa = (a * ax).sum(-1)
+            pb = (b * ax).sum(-1)
+            sep |= (pa.max(-1) + margin < pb.min(-1)) | (pb.max(-1) + margin < pa.min(-1))
+    return ~sep
 
 
 def _sat_separated_cols(
@@ -243,7 +288,7 @@ def box_sample_points(boxes: Tensor, per_edge: int = 3) -> Tensor:
     """
     if per_edge < 2:
         raise ValueError(f"box_sample_points: per_edge (RewardConfig.map_samples) must be >= 2, got {per_edge}")
-    corners = box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4])  # [..., 4, 2]
+    corners = box_corners(boxes[..., 0], boxes[..., 1], boxes[..., 4], boxes[..., 2], boxes[..., 3])  # [..., 4, 2]
     nxt = corners.roll(-1, dims=-2)
     frac = torch.arange(per_edge - 1, device=boxes.device, dtype=boxes.dtype) / (per_edge - 1)
     edge = corners[..., :, None, :] + frac[:, None] * (nxt - corners)[..., :, None, :]  # [..., 4, k-1, 2]
@@ -278,3 +323,31 @@ def points_in_bev(points: Tensor, bev: Tensor) -> Tensor:
     idx = (row.clamp(0, BEV_SIZE - 1) * BEV_SIZE + col.clamp(0, BEV_SIZE - 1)).long()
     vals = bev.reshape(b, -1).bool().gather(1, idx)
     return (vals & inside).reshape(points.shape[:-1])
+
+
+def agent_mask(batch: dict, agents: str = "metric") -> Tensor:
+    """``bool [B, A, n]``: the agents, and their future steps, that a collision check uses.
+
+    Always: the agent exists (``agent_valid``) and has a box at step t
+    (``agent_fut_masks``).  ``agents``:
+
+    - ``"metric"``: the planning metric's agents (the VAD / ST-P3 evaluation
+      protocol): ``agent_eval_mask`` (lidar + radar points > 0, centre within the
+      15 x 30 m evaluation range at T) and class vehicle or human.  The
+      release's reward and competition score use the same set.
+    - ``"vehicle_human"``: every vehicle and human, no range or points filter.
+    - ``"all"``: every agent, barriers and cones included.
+    """
+    if agents not in COLLISION_AGENTS:
+        raise ValueError(f"agent_mask: agents (RewardConfig.collision_agents) must be one of {COLLISION_AGENTS}, got {agents!r}")
+    keys = ("agent_valid", "agent_fut_masks") + {"metric": ("agent_cls", "agent_eval_mask"), "vehicle_human": ("agent_cls",), "all": ()}[agents]
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"agent_mask(agents={agents!r}): batch is missing {missing} (see coirl.datamodules.schema)")
+    keep = batch["agent_valid"].bool()
+    if agents != "all":
+        cls = batch["agent_cls"]
+        keep = keep & ((cls == AGENT_VEHICLE) | (cls == AGENT_HUMAN))
+    if agents == "metric":
+        keep = keep & batch["agent_eval_mask"].bool()
+    return keep[..., None] & (batch["agent_fut_masks"] > 0)
