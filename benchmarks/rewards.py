@@ -23,8 +23,9 @@ import time
 
 import torch
 
+from coirl.callbacks.competition_score import competition_score
 from coirl.geometry import boxes_overlap, ego_boxes_from_plan
-from coirl.rewards import RewardConfig, boxes_overlap_fcl, competition_score, compute_rewards
+from coirl.rewards import RewardConfig, boxes_overlap_fcl, compute_rewards
 
 
 def make_sample(device: str, m: int = 192, n: int = 6, a: int = 64, seed: int = 0) -> tuple[torch.Tensor, dict]:

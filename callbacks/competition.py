@@ -1,4 +1,4 @@
-"""Competition between the IL actor and the RL actor (paper s.3.4; REFERENCE s.2).
+"""Competition between the IL actor and the RL actor (paper s.3.4; as the authors' release runs it).
 
 Every training iteration each actor's mean trajectory is scored; the scores
 are accumulated. Every ``every_n_steps`` iterations the accumulated scores,
@@ -11,7 +11,7 @@ thresholds ``gap_scale x min_gap``, ``gap_scale x max_gap``:
 
 What is accumulated, exactly as the release (``CompetitiveLearningMachine``):
 each iteration adds, per actor, the mean over the batch of the per-sample score
-(:func:`coirl.rewards.competition_score`); after ``k = every_n_steps``
+(:func:`coirl.callbacks.competition_score.competition_score`); after ``k = every_n_steps``
 iterations the sums are averaged over the ranks.  The release runs batch 1 per
 GPU on 8 GPUs, so its ``S`` is the sum over k = 100 iterations of the 8 GPUs'
 mean, i.e. ``k`` times the mean per-sample score over the 800 samples.  Here
@@ -71,8 +71,7 @@ from torch import Tensor, nn
 from lightning.pytorch.utilities import rank_zero_warn
 
 from coirl.report import atomic_write_text
-from coirl.rewards import competition_score
-from coirl.rewards.terms import COMPETITION_SCORES
+from coirl.callbacks.competition_score import COMPETITION_SCORES, competition_score
 
 RELEASE_MODULES: tuple[str, ...] = (
     "latent.view_queries",

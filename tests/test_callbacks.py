@@ -203,7 +203,7 @@ class FakeTrainer:
 
 
 def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
-    from coirl.rewards import competition_score
+    from coirl.callbacks.competition_score import competition_score
     from tests.batch_factory import make_batch
 
     m = HoldoutModule()
@@ -252,7 +252,7 @@ def test_competition_holdout_needs_holdout_scenes():
 
 
 def test_competition_sums_batch_means_of_the_release_score_and_scales_the_gaps():
-    from coirl.rewards import competition_score
+    from coirl.callbacks.competition_score import competition_score
     from tests.batch_factory import make_batch
 
     m = HoldoutModule()

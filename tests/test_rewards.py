@@ -1,13 +1,16 @@
-"""Reward terms (paper section 3.3, REFERENCE section 2) and the competition score."""
+"""Reward terms (paper section 3.3) and the competition score built on them (paper section 3.4)."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
 
-from coirl.rewards import RewardConfig, competition_score, compute_rewards
+from coirl.callbacks.competition_score import competition_score
+from coirl.rewards import RewardConfig, compute_rewards
 
 PI2 = math.pi / 2
 
@@ -231,3 +234,12 @@ def test_paper_config_reward_is_the_release_behaviour():
     cfg = RewardConfig(**yaml.safe_load((REPO / "configs/coirl.yaml").read_text())["model"]["reward"])
     assert (cfg.collision_agents, cfg.ignore_expert_collisions, cfg.ignore_expert_off_road) == ("metric", True, True)
     assert (RewardConfig().collision_agents, RewardConfig().ignore_expert_off_road) == ("metric", True)
+
+
+def test_rewards_and_metrics_do_not_import_each_other():
+    """The competition score, which needs both, lives in coirl.callbacks: neither package loads the other."""
+    code = ("import sys, importlib; importlib.import_module(sys.argv[1]); "
+            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('coirl.')}))")
+    for mod, other in (("coirl.rewards", "metrics"), ("coirl.metrics", "rewards")):
+        out = subprocess.run([sys.executable, "-c", code, mod], capture_output=True, text=True, check=True).stdout
+        assert "geometry" in out and f"'{other}'" not in out, (mod, out)

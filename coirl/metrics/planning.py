@@ -22,9 +22,9 @@ import torch
 import torchmetrics
 from torch import Tensor
 
-from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
 from coirl.geometry import (EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, boxes_overlap, ego_boxes_from_plan,
                             position_errors)
+from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3)
 STEPS_PER_S: int = 2
