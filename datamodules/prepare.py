@@ -4,7 +4,7 @@
 the map expansion with ``NuScenesMap`` (v1.0-mini, v1.0-trainval and the
 synthetic world take the same path) and writes a cache (:mod:`.cache`).
 
-Conventions (REFERENCE section 3, VAD's converter):
+Conventions (the VAD / ST-P3 evaluation protocol, as VAD's converter writes it):
 
 - Frame: the keyframe's LIDAR_TOP frame at T (x right, y forward, metres).
   A trajectory point is the origin of a keyframe's LIDAR_TOP sensor, mapped
@@ -272,8 +272,22 @@ def _scene_samples(nusc, scene: dict) -> list[dict]:
     return out
 
 
-def _ego_offsets(positions: np.ndarray, idx: int) -> dict:
-    """Future / history displacements of sample ``idx`` from lidar-origin positions ``[n, 2]`` in frame T."""
+def ego_offsets(positions: np.ndarray, idx: int) -> dict:
+    """The ego's future, history and command at keyframe ``idx`` of a scene (module docstring).
+
+    Args:
+        positions: ``[n, 2]`` lidar origins of the scene's ``n`` keyframes, in the lidar frame of
+            keyframe ``idx`` (so ``positions[idx]`` is 0).
+        idx: the keyframe.
+
+    Returns:
+        ``ego_fut_trajs [6, 2]`` and ``ego_fut_masks [6]`` (float32; past the scene end the last
+        position repeats, mask 0), ``fut_valid`` (bool), ``cmd`` (0 right, 1 left, 2 straight, of
+        the last padded future position's x rounded to 1e-6 m), ``ego_his_trajs [2, 2]`` and
+        ``ego_his_masks [2]`` (float32, oldest first; before the scene start the earliest
+        position repeats, mask 0). The cache is written with it, and the closed loop builds its
+        history and command with it.
+    """
     n = len(positions)
     fut = np.zeros((N_FUTURE + 1, 2))
     fut_mask = np.zeros(N_FUTURE, np.float32)
@@ -321,7 +335,7 @@ def prepare_scene(scene_token: str) -> dict:
     for idx, s in enumerate(samples):
         g2l = np.linalg.inv(l2g[idx])
         pos = (origins @ g2l[:3, :3].T + g2l[:3, 3])[:, :2]
-        for k, v in _ego_offsets(pos, idx).items():
+        for k, v in ego_offsets(pos, idx).items():
             rec[k].append(v)
         rec["tokens"].append(s["token"])
         rec["timestamp"].append(s["timestamp"])

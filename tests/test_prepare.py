@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from coirl.datamodules.cache import DataError, load_cache
-from coirl.datamodules.prepare import expected_settings, prepare
+from coirl.datamodules.prepare import ego_offsets, expected_settings, prepare
 from coirl.datamodules.schema import CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT
 from tests.nusc_fixtures import build_fixture, straight_scene
 
@@ -197,3 +197,24 @@ def test_missing_map_expansion_names_the_file(tmp_path):
     build_fixture(root, [straight_scene("scene-0001", 2)], version=VERSION, write_map=False)
     msg = _one_line_error(lambda: prepare(root, VERSION, tmp_path / "c", num_workers=0, progress=False))
     assert str(root / "maps" / "expansion" / "singapore-onenorth.json") in msg
+
+
+def test_ego_offsets_future_history_and_command():
+    """ego_offsets (the cache's rule, and the closed loop's): 8 keyframes 2 m apart along y, drifting
+    right from the 5th. First keyframe: no history, a full future that ends 2.5 m right (command
+    right). 6th keyframe: history of two 2 m-ish steps, future padded after 2 steps (masks 0)."""
+    track = np.array([[0.0, 2.0 * i] for i in range(5)] + [[1.0, 9.5], [2.5, 11.0], [4.5, 12.0]])
+    first = ego_offsets(track - track[0], 0)
+    np.testing.assert_array_equal(first["ego_fut_trajs"], [[0, 2], [0, 2], [0, 2], [0, 2], [1, 1.5], [1.5, 1.5]])
+    assert first["ego_fut_masks"].tolist() == [1.0] * 6 and first["fut_valid"] and first["cmd"] == CMD_RIGHT
+    assert first["ego_his_trajs"].tolist() == [[0.0, 0.0], [0.0, 0.0]] and first["ego_his_masks"].tolist() == [0.0, 0.0]
+    sixth = ego_offsets(track - track[5], 5)
+    np.testing.assert_array_equal(sixth["ego_his_trajs"], [[0, 2], [1, 1.5]])
+    assert sixth["ego_his_masks"].tolist() == [1.0, 1.0]
+    np.testing.assert_array_equal(sixth["ego_fut_trajs"], [[1.5, 1.5], [2, 1], [0, 0], [0, 0], [0, 0], [0, 0]])
+    assert sixth["ego_fut_masks"].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0] and not sixth["fut_valid"]
+    assert sixth["cmd"] == CMD_RIGHT  # the last (padded) position is 3.5 m right
+    second = ego_offsets(track - track[1], 1)  # one step of history: the older end repeats, mask 0
+    assert second["ego_his_trajs"].tolist() == [[0.0, 0.0], [0.0, 2.0]] and second["ego_his_masks"].tolist() == [0.0, 1.0]
+    straight = ego_offsets(np.array([[0.0, 2.0 * i] for i in range(8)]), 0)
+    assert straight["cmd"] == CMD_STRAIGHT

@@ -7,7 +7,7 @@ shrinking, else INTER_LINEAR), BGR -> RGB, channel first, ``crop_top`` rows drop
 ``K @ ego<-cam^-1 @ ego<-lidar`` from the world's calibration (the synthetic ego is flat and all
 sensors of a keyframe share its pose), rows 0 and 1 scaled by ``W / w`` and ``H / h`` of the
 camera file, row 1 less ``crop_top`` times row 2. The ego history and the command come from
-:func:`coirl.datamodules.prepare._ego_offsets`, the rule that wrote the cache.
+:func:`coirl.datamodules.prepare.ego_offsets`, the rule that wrote the cache.
 
 ``tests/test_sim.py`` checks these against the DataModule's batch of the same keyframe.
 """
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from coirl.datamodules.nuscenes import IMAGENET_MEAN, IMAGENET_STD, normalisation, resize_rgb, view_lidar2img
-from coirl.datamodules.prepare import _ego_offsets
+from coirl.datamodules.prepare import ego_offsets
 from coirl.datamodules.schema import CAMERAS
 from coirl.sim.scenes import Calibration
 
@@ -63,7 +63,7 @@ def history_and_command(past: list[np.ndarray], target: np.ndarray) -> tuple[tor
         target: the route point 3 s ahead (:func:`coirl.sim.loop.route_target`), lidar frame ``[2]``.
     """
     pos = np.stack([*past, np.zeros(2), np.asarray(target, float)])
-    rec = _ego_offsets(pos, len(past))
+    rec = ego_offsets(pos, len(past))
     return torch.from_numpy(rec["ego_his_trajs"]), int(rec["cmd"])
 
 
