@@ -188,6 +188,34 @@ def test_tracker_respects_its_limits():
 # ----------------------------------------------------------------------------- agents
 
 
+def test_agent_tracks_stack_the_worlds_states_and_limits_are_the_worlds():
+    """AgentTracks is the world's States, [A, N]: log_tracks stacks the agents' Trajs (copies); the
+    tracker brakes at most as the world's drivers do, at the world's step."""
+    from dataclasses import fields
+
+    from coirl.datamodules.synth.traffic import B_MAX, DT, States, Traj
+    from coirl.sim import tracker
+    from coirl.sim.agents import log_tracks
+
+    def traj(x0, size):
+        n = np.arange(3.0)
+        return Traj(x0 + n, 2 * n, 0 * n, 1 + 0 * n, n, np.array([True, True, False]), size, 60)
+
+    a, b = traj(0.0, (4.6, 1.9, 1.65)), traj(10.0, (0.7, 0.65, 1.75))
+    tr = log_tracks([a, b], ["vehicle.car", "human.pedestrian.adult"], 3)
+    assert isinstance(tr, States) and [f.name for f in fields(States)] == ["x", "y", "yaw", "v", "s", "present"]
+    np.testing.assert_array_equal(tr.x, [[0, 1, 2], [10, 11, 12]])
+    assert tr.present.dtype == bool and tr.present.tolist() == [[True, True, False]] * 2
+    np.testing.assert_array_equal(tr.size, [[4.6, 1.9, 1.65], [0.7, 0.65, 1.75]])
+    assert tr.n_agents == 2 and tr.category == ["vehicle.car", "human.pedestrian.adult"]
+    tr.x[0, 0] = 99.0
+    assert a.x[0] == 0.0  # a copy: the reactive mode writes into it
+    empty = log_tracks([], [], 4)
+    assert empty.x.shape == (0, 4) and empty.n_agents == 0
+    assert (Limits().max_decel, tracker.DT) == (B_MAX, DT) == (7.0, 0.1)
+
+
+
 def test_reactive_agents_stop_for_a_stopped_ego(sim_world):
     """An ego that stops at once is rear-ended by a logged follower (not its fault); reactive
     followers stop behind it (the world's car-following model)."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from coirl.datamodules.synth.traffic import DT, Traj, drive
+from coirl.datamodules.synth.traffic import DT, States, Traj, drive
 from coirl.datamodules.synth.world import Path
 from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 
@@ -29,19 +29,12 @@ REACT_RANGE = 40.0  # m: a vehicle farther from the ego than this plus both spee
 
 
 @dataclass
-class AgentTracks:
-    """Agent states at 10 Hz over the scene's ``N`` steps, ``A`` agents (scene order).
-
-    x, y (box centre), yaw, v, s (arc length on the agent's path): ``[A, N]`` float;
-    present ``[A, N]`` bool; size ``[A, 3]`` (length, width, height); category ``[A]``.
+class AgentTracks(States):
+    """Agent states at 10 Hz over the scene's ``N`` steps, ``A`` agents (scene order): the world's
+    :class:`States` stacked, ``[A, N]`` each (x, y, yaw, v, s float; present bool), with
+    size ``[A, 3]`` (length, width, height) and category ``[A]``.
     """
 
-    x: np.ndarray
-    y: np.ndarray
-    yaw: np.ndarray
-    v: np.ndarray
-    s: np.ndarray
-    present: np.ndarray
     size: np.ndarray
     category: list[str]
 

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from coirl.datamodules.synth.cameras import LIDAR_TRANSLATION
+from coirl.datamodules.synth.traffic import B_MAX, DT  # DT: the control step is the world's simulation step
 
-DT = 0.1  # s, control step (the world's simulation step)
 INTEGRATION_SUBSTEPS = 10
 PLAN_DT = 0.5  # s between plan points
 EXTEND_NODES = 4  # plan nodes added past its end (2 s), see extend_reference
@@ -51,7 +51,7 @@ class Limits:
     max_steer: float = 0.6  # rad (34 deg)
     max_steer_rate: float = 0.8  # rad/s
     max_accel: float = 3.0  # m/s^2
-    max_decel: float = 7.0  # m/s^2, the world's hardest braking (traffic.B_MAX)
+    max_decel: float = B_MAX  # m/s^2, the world's hardest braking
     max_speed: float = 25.0  # m/s
 
 

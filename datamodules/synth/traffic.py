@@ -20,10 +20,10 @@ import numpy as np
 
 from coirl.datamodules.synth.world import Path, _wrap
 
-DT = 0.1  # s, simulation step (keyframes every 5 steps = 2 Hz)
+DT = 0.1  # s, simulation step (keyframes every 5 steps = 2 Hz); also the closed loop's control step
 A_LAT = 2.5  # m/s^2, lateral acceleration in curves
 OMEGA_MAX = 0.7  # rad/s, yaw-rate bound of vehicles
-B_MAX = 7.0  # m/s^2, hardest braking
+B_MAX = 7.0  # m/s^2, hardest braking of every driver (the closed loop's ego included)
 
 SIZES: dict[str, tuple[float, float, float]] = {  # category -> (length, width, height)
     "vehicle.car": (4.6, 1.9, 1.65),
@@ -64,8 +64,10 @@ class Mover:
 
 
 @dataclass
-class Traj:
-    """Simulated states, all [N]: centre x, y, yaw, speed v, arc length s, presence."""
+class States:
+    """Simulated states of road users at :data:`DT`: box centre x, y, yaw, speed v, arc length s
+    on the path, presence; ``[N]`` each for one road user (:class:`Traj`), ``[A, N]`` for ``A``
+    road users at once."""
 
     x: np.ndarray
     y: np.ndarray
@@ -73,6 +75,12 @@ class Traj:
     v: np.ndarray
     s: np.ndarray
     present: np.ndarray
+
+
+@dataclass
+class Traj(States):
+    """One road user's simulated states (``[N]`` each), its size and how far ahead others see it."""
+
     size: tuple[float, float, float]
     horizon_steps: int
 
