@@ -316,7 +316,7 @@ def test_road_class_sets_lanes_markings_and_limit(location):
         assert all(limit * 0.9 <= a.speed_limit <= limit for a in world.arms.values())
     assert centre_style(st, 0) == "dashed"
     plan = next(p for p in plan_scenes("demo", seed=3) if p.location == location)
-    _, ego_tr, *_ = simulate_scene(plan)
+    ego_tr = simulate_scene(plan).expert
     limit = st.speed_limits[plan.road_class]
     assert 0.92 * limit - 1e-6 <= ego_tr.v[0] <= limit + 1e-6
 

@@ -30,8 +30,8 @@ from coirl.datamodules.cache import DataError
 from coirl.datamodules.prepare import make_transform
 from coirl.datamodules.schema import CAMERAS
 from coirl.datamodules.synth.cameras import camera_rig
-from coirl.datamodules.synth.generate import (PRESETS, STEPS_PER_KEYFRAME, WORLD_VERSION, ScenePlan, plan_scenes,
-                                              simulate_scene)
+from coirl.datamodules.synth.generate import (PRESETS, STEPS_PER_KEYFRAME, WORLD_VERSION, ScenePlan, keyframe_timestamp,
+                                              plan_scenes, simulate_scene)
 from coirl.datamodules.synth.traffic import Mover, Traj
 from coirl.datamodules.synth.world import Path as RoutePath, World
 from coirl.sim.frames import rear_from_centre
@@ -269,15 +269,16 @@ def _write_pickle(f: Path, scene: SimScene) -> None:
 
 def _simulate(world: SimWorld, name: str) -> SimScene:
     plan = world.plans[name]
-    w, expert, movers, agents, placed, ego = simulate_scene(plan, world.attempts[name])
-    _check_ego_poses(world, plan, expert)
+    sim = simulate_scene(plan, world.attempts[name])
+    placed, ego = sim.events, sim.ego
+    _check_ego_poses(world, plan, sim.expert)
     rec = next(m for m in world.meta["scenes"] if m["name"] == name)
     if (list(placed), list(ego.tags)) != (list(rec.get("events", placed)), list(rec.get("ego", ego.tags))):
         raise DataError(f"{name}: re-simulated with events {placed} (ego {ego.tags}), but the world records "
                         f"{rec.get('events')} (ego {rec.get('ego')}): it was written with other event rates and "
                         "cannot be re-created")
     split = next((s for s in ("train", "val") if name in world.splits.get(s, [])), "other")
-    return SimScene(name, plan, w, expert, ego.path, agents, movers, list(placed), list(ego.tags), split)
+    return SimScene(name, plan, sim.world, sim.expert, ego.path, sim.agents, sim.movers, list(placed), list(ego.tags), split)
 
 
 _POSES: dict[str, dict[int, tuple]] = {}
@@ -292,7 +293,7 @@ def _check_ego_poses(world: SimWorld, plan: ScenePlan, expert: Traj, tol: float 
     poses = _POSES[key]
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
-        ts = plan.timestamp0 + kf * 500_000
+        ts = keyframe_timestamp(plan, kf)
         if ts not in poses:
             raise DataError(f"{world.dataroot}: no ego pose at {ts} for {plan.name} keyframe {kf}")
         (tx, ty, _), (qw, _, _, qz) = poses[ts]

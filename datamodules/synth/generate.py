@@ -47,6 +47,7 @@ ROUTES = ("left", "right", "straight")
 # S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
 ROUTE_CYCLE = ("right", "left", "straight", "right", "left")
 STEPS_PER_KEYFRAME = 5  # 10 Hz simulation, 2 Hz keyframes
+KEYFRAME_US = 500_000  # microseconds between keyframes (2 Hz)
 EVENTS = ("ped_step_out", "cut_in", "hard_brake", "stalled")
 ANNOTATION_RANGE = 60.0  # m around the ego
 
@@ -405,7 +406,30 @@ def _quat_yaw(yaw: float) -> list[float]:
     return list(Quaternion(axis=[0, 0, 1], angle=float(yaw)).elements)
 
 
-def simulate_scene(plan: ScenePlan, attempt: int = 0):
+@dataclass
+class SceneSimulation:
+    """One simulated scene, no files (:func:`simulate_scene`); 10 Hz, ``N`` steps.
+
+    ``expert``: the expert's box-centre trajectory; ``ego``: the expert as a :class:`Mover` (its
+    ``path`` is the route it drove, lane-change detours included, its ``tags`` what it did);
+    ``movers`` / ``agents``: the other road users' movers and trajectories, in the world's
+    priority order (the ego left out); ``events``: the long-tail events actually placed.
+    """
+
+    world: World
+    expert: Traj
+    ego: Mover
+    movers: list[Mover]
+    agents: list[Traj]
+    events: list[str]
+
+
+def keyframe_timestamp(plan: ScenePlan, keyframe: int) -> int:
+    """The timestamp (us) the generator gives keyframe ``keyframe`` of ``plan``'s scene."""
+    return plan.timestamp0 + keyframe * KEYFRAME_US
+
+
+def simulate_scene(plan: ScenePlan, attempt: int = 0) -> SceneSimulation:
     """World, movers and trajectories of one scene (no files).  Raises ExpertError if the
     expert's checks fail."""
     rng = np.random.default_rng([plan.seed, attempt])
@@ -464,7 +488,7 @@ def simulate_scene(plan: ScenePlan, attempt: int = 0):
         problems.append("ego exceeds acceleration / yaw-rate bounds")
     if problems:
         raise ExpertError(f"{plan.name} (attempt {attempt}): " + "; ".join(problems))
-    return world, ego_tr, agent_movers, agents, placed, ego
+    return SceneSimulation(world, ego_tr, ego, agent_movers, agents, placed)
 
 
 def visibility_fractions(t: int, lidar_xy, agents: list[Traj], idx: list[int]) -> np.ndarray:
@@ -499,12 +523,13 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     errors = []
     for attempt in range(max_attempts):
         try:
-            world, ego_tr, movers, agents, placed, ego = simulate_scene(plan, attempt)
+            sim = simulate_scene(plan, attempt)
             break
         except ExpertError as e:
             errors.append(str(e))
     else:
         raise ExpertError(f"{plan.name}: expert checks failed {max_attempts} times: " + " | ".join(errors))
+    world, ego_tr, ego, movers, agents, placed = sim.world, sim.expert, sim.ego, sim.movers, sim.agents, sim.events
     rng = np.random.default_rng([plan.seed, 99])
     rig = camera_rig(plan.image_size)
     st = world.style
@@ -515,7 +540,7 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     tint = {i: float(rng.uniform(0.8, 1.15)) for i in range(len(agents))}
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
-        ts = plan.timestamp0 + kf * 500_000
+        ts = keyframe_timestamp(plan, kf)
         cx, cy, yaw = float(ego_tr.x[t]), float(ego_tr.y[t]), float(ego_tr.yaw[t])
         ox, oy = cx - EGO_BOX_OFFSET * math.cos(yaw), cy - EGO_BOX_OFFSET * math.sin(yaw)
         lidar_xy = (ox + LIDAR_TRANSLATION[0] * math.cos(yaw), oy + LIDAR_TRANSLATION[0] * math.sin(yaw))
@@ -749,5 +774,5 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
             "redraws": int(sum(r["attempts"] - 1 for r in results))}
 
 
-__all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "plan_scenes", "simulate_scene", "generate_scene", "keyframe_commands",
-           "synthesize"]
+__all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "SceneSimulation", "plan_scenes", "simulate_scene",
+           "keyframe_timestamp", "generate_scene", "keyframe_commands", "synthesize"]
