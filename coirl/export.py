@@ -98,20 +98,12 @@ def export_planner(module, image_size: tuple[int, int], out: str | Path, fmt: st
 
 def example_inputs(planner: DeployedPlanner, image_size: tuple[int, int], batch: int) -> tuple[Tensor, ...]:
     """Inputs in ``planner.inputs`` order for tracing and timing: random images, the synthetic
-    world's camera rig (:func:`camera_rig`, lidar mounting as the synthetic world writes it),
-    a straight command."""
-    from coirl.datamodules.prepare import make_transform
-    from coirl.datamodules.synth.cameras import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
+    world's camera rig (:func:`coirl.datamodules.synth.rig.rig_calibration`), a straight command."""
+    from coirl.datamodules.synth.rig import rig_calibration
 
     w, h = image_size
     v = len(CAMERAS)
-    lidar2ego = make_transform(LIDAR_TRANSLATION, LIDAR_ROTATION.elements)
-    mats = []
-    for cam in (camera_rig((w, h))[ch] for ch in CAMERAS):
-        K = np.eye(4)
-        K[:3, :3] = cam.K
-        mats.append(K @ np.linalg.inv(make_transform(cam.t, cam.rotation_wxyz)) @ lidar2ego)
-    lidar2img = torch.from_numpy(np.stack(mats)).float().expand(batch, v, 4, 4).contiguous()
+    lidar2img = torch.from_numpy(rig_calibration((w, h)).lidar2img()).float().expand(batch, v, 4, 4).contiguous()
     g = torch.Generator().manual_seed(0)
     named = {
         "img": torch.randn(batch, v, 3, h, w, generator=g),

@@ -335,3 +335,24 @@ def test_ground_texture_survives_the_demo_resolution():
     blocks = a[..., 0].reshape(40, 6, 60, 6).mean((1, 3))
     assert blocks.std() > 0.5 * TEXTURE_COARSE_STD
     assert abs(float(a.mean())) < 2.0
+
+
+# ----------------------------------------------------------------------------- shared with coirl.sim
+
+
+def test_rig_calibration_projects_cam_fronts_axis_to_its_principal_point():
+    """rig_calibration's lidar2img (the exporter's and the closed loop's): a point 20 m along CAM_FRONT's
+    optical axis lands on the principal point of the scaled intrinsics, at depth 20 m."""
+    from coirl.datamodules.schema import CAMERAS
+    from coirl.datamodules.synth.rig import CAMERA_MOUNTS, LIDAR_TRANSLATION, rig_calibration
+
+    calib = rig_calibration((400, 224))
+    l2i = calib.lidar2img()
+    assert l2i.shape == (6, 4, 4) and calib.size.tolist() == [[400, 224]] * 6
+    (tx, ty, tz), _, (_, cx, cy) = CAMERA_MOUNTS["CAM_FRONT"]
+    ego = np.array([tx + 20.0, ty, tz])  # ego frame (x forward, y left); the lidar's x is the ego's right
+    p = np.array([-(ego[1] - LIDAR_TRANSLATION[1]), ego[0] - LIDAR_TRANSLATION[0], ego[2] - LIDAR_TRANSLATION[2], 1.0])
+    u, v, z, _ = l2i[CAMERAS.index("CAM_FRONT")] @ p
+    np.testing.assert_allclose([u / z, v / z, z], [cx * 400 / 1600, cy * 224 / 900, 20.0], atol=1e-6)
+    assert calib.differences(rig_calibration((400, 224))) == []
+    assert calib.differences(rig_calibration((192, 112)))[0] == "CAM_FRONT is 400x224 here, 192x112 there"

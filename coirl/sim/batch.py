@@ -3,11 +3,11 @@
 Per view (``CAMERAS`` order): the camera image (as decoded from its JPEG, see :mod:`.render`)
 resized to ``image_size = (W, H)`` with ``read_image``'s interpolation (INTER_AREA when
 shrinking, else INTER_LINEAR), BGR -> RGB, channel first, ``crop_top`` rows dropped, then
-``(x / 255 - mean) / std`` with the dataset's float32 ``scale`` / ``shift``. ``lidar2img`` is
-``K @ ego<-cam^-1 @ ego<-lidar`` from the world's calibration (the synthetic ego is flat and all
-sensors of a keyframe share its pose), rows 0 and 1 scaled by ``W / w`` and ``H / h`` of the
-camera file, row 1 less ``crop_top`` times row 2. The ego history and the command come from
-:func:`coirl.datamodules.prepare.ego_offsets`, the rule that wrote the cache.
+``(x / 255 - mean) / std`` with the dataset's float32 ``scale`` / ``shift``. ``lidar2img`` is the
+world's calibration's (:meth:`coirl.datamodules.synth.rig.Calibration.lidar2img`) through the
+dataset's :func:`~coirl.datamodules.nuscenes.view_lidar2img` (rows 0 and 1 scaled by ``W / w`` and
+``H / h`` of the camera file, row 1 less ``crop_top`` times row 2). The ego history and the
+command come from :func:`coirl.datamodules.prepare.ego_offsets`, the rule that wrote the cache.
 
 ``tests/test_sim.py`` checks these against the DataModule's batch of the same keyframe.
 """
@@ -22,7 +22,7 @@ import torch
 from coirl.datamodules.nuscenes import IMAGENET_MEAN, IMAGENET_STD, normalisation, resize_rgb, view_lidar2img
 from coirl.datamodules.prepare import ego_offsets
 from coirl.datamodules.schema import CAMERAS
-from coirl.sim.scenes import Calibration
+from coirl.datamodules.synth.rig import Calibration
 
 
 @dataclass(frozen=True)
@@ -45,13 +45,8 @@ def normalised_views(images: dict[str, np.ndarray], spec: ViewSpec) -> torch.Ten
 
 def lidar2img(calib: Calibration, spec: ViewSpec) -> torch.Tensor:
     """``[V, 4, 4]`` float32 lidar -> pixel of the resized, cropped views."""
-    raw = []
-    for v in range(len(CAMERAS)):
-        K = np.eye(4)
-        K[:3, :3] = calib.K[v]
-        raw.append(K @ np.linalg.inv(calib.cam2ego[v]) @ calib.lidar2ego)
-    size = np.asarray([calib.size[v] for v in range(len(CAMERAS))], np.float64)
-    return torch.from_numpy(view_lidar2img(np.stack(raw), size, spec.image_size, spec.crop_top))
+    size = np.asarray(calib.size, np.float64)
+    return torch.from_numpy(view_lidar2img(calib.lidar2img(), size, spec.image_size, spec.crop_top))
 
 
 def history_and_command(past: list[np.ndarray], target: np.ndarray) -> tuple[torch.Tensor, int]:

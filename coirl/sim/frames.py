@@ -13,7 +13,8 @@ import math
 
 import numpy as np
 
-from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET, LIDAR_ROTATION, LIDAR_TRANSLATION
+from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET
+from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
 
 LIDAR_YAW = float(LIDAR_ROTATION.yaw_pitch_roll[0])  # -pi/2: lidar x axis = ego's right
 

@@ -28,14 +28,15 @@ import numpy as np
 import torch
 
 from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
-from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET, LIDAR_TRANSLATION
+from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
+from coirl.datamodules.synth.rig import LIDAR_TRANSLATION, Calibration
 from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
 from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
 from coirl.sim.frames import centre_from_rear, global_to_lidar, lidar_xy, path_arclength, plan_to_global, rear_from_centre
 from coirl.sim.planners import Planner
 from coirl.sim.render import SceneRenderer, render_views, scene_renderer
-from coirl.sim.scenes import Calibration, SimScene
+from coirl.sim.scenes import SimScene
 from coirl.sim.tracker import DT, Gains, Limits, track
 
 FIRST_KEYFRAME = N_HISTORY

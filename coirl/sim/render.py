@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from coirl.datamodules.schema import CAMERAS
-from coirl.datamodules.synth.cameras import CLASS_COLOURS, BevRaster, Renderer, camera_rig
+from coirl.datamodules.synth.cameras import CLASS_COLOURS, BevRaster, Renderer
+from coirl.datamodules.synth.rig import camera_rig
 from coirl.sim.agents import AgentTracks
 from coirl.sim.frames import lidar_xy
 from coirl.sim.scenes import SimScene

@@ -29,43 +29,15 @@ import numpy as np
 from coirl.datamodules.cache import DataError
 from coirl.datamodules.prepare import make_transform
 from coirl.datamodules.schema import CAMERAS
-from coirl.datamodules.synth.cameras import camera_rig
 from coirl.datamodules.synth.generate import (PRESETS, STEPS_PER_KEYFRAME, WORLD_VERSION, ScenePlan, keyframe_timestamp,
                                               plan_scenes, simulate_scene)
+from coirl.datamodules.synth.rig import Calibration, rig_calibration
 from coirl.datamodules.synth.traffic import Mover, Traj
 from coirl.datamodules.synth.world import Path as RoutePath, World
+from coirl.datamodules.synth.writer import LIDAR_CHANNEL
 from coirl.sim.frames import rear_from_centre
 
-LIDAR = "LIDAR_TOP"
 SCENE_CACHE_FORMAT = 1  # bump when SimScene (or what it holds) changes: old pickles are ignored
-
-
-@dataclass
-class Calibration:
-    """The world's sensors, from its ``calibrated_sensor`` / ``sensor`` / ``sample_data`` tables.
-
-    ``cam2ego [V, 4, 4]``, ``K [V, 3, 3]`` and ``size [V, 2]`` (W, H of the camera files) in
-    :data:`CAMERAS` order; ``lidar2ego [4, 4]``.
-    """
-
-    cam2ego: np.ndarray
-    K: np.ndarray
-    size: np.ndarray
-    lidar2ego: np.ndarray
-
-    def differences(self, other: "Calibration", tol: float = 1e-6) -> list[str]:
-        """Human-readable differences from ``other`` (empty: the same camera setup)."""
-        out = []
-        for v, ch in enumerate(CAMERAS):
-            if tuple(self.size[v]) != tuple(other.size[v]):
-                out.append(f"{ch} is {self.size[v][0]}x{self.size[v][1]} here, {other.size[v][0]}x{other.size[v][1]} there")
-            elif np.abs(self.K[v] - other.K[v]).max() > tol * max(1.0, np.abs(other.K[v]).max()):
-                out.append(f"{ch} intrinsics differ")
-            elif np.abs(self.cam2ego[v] - other.cam2ego[v]).max() > tol:
-                out.append(f"{ch} mounting differs")
-        if np.abs(self.lidar2ego - other.lidar2ego).max() > tol:
-            out.append("LIDAR_TOP mounting differs")
-        return out
 
 
 @dataclass
@@ -134,25 +106,14 @@ def read_calibration(dataroot: str | Path, version: str) -> Calibration:
             sizes[ch] = (int(rec["width"]), int(rec["height"]))
             if len(sizes) == len(CAMERAS):
                 break
-    missing = [ch for ch in (*CAMERAS, LIDAR) if ch not in by_ch] + [ch for ch in CAMERAS if ch not in sizes]
+    missing = [ch for ch in (*CAMERAS, LIDAR_CHANNEL) if ch not in by_ch] + [ch for ch in CAMERAS if ch not in sizes]
     if missing:
         raise DataError(f"{d}: no calibrated sensor / image for {', '.join(dict.fromkeys(missing))}")
     cam2ego = np.stack([make_transform(by_ch[ch]["translation"], by_ch[ch]["rotation"]) for ch in CAMERAS])
     K = np.stack([np.asarray(by_ch[ch]["camera_intrinsic"], float) for ch in CAMERAS])
-    lid = by_ch[LIDAR]
+    lid = by_ch[LIDAR_CHANNEL]
     return Calibration(cam2ego, K, np.asarray([sizes[ch] for ch in CAMERAS], np.int64),
                        make_transform(lid["translation"], lid["rotation"]))
-
-
-def rig_calibration(image_size: tuple[int, int]) -> Calibration:
-    """The calibration the renderer uses (:func:`camera_rig`; lidar as the generator writes it)."""
-    from coirl.datamodules.synth.cameras import LIDAR_ROTATION, LIDAR_TRANSLATION
-
-    rig = camera_rig(tuple(image_size))
-    return Calibration(np.stack([make_transform(rig[ch].t, rig[ch].rotation_wxyz) for ch in CAMERAS]),
-                       np.stack([rig[ch].K for ch in CAMERAS]),
-                       np.asarray([(rig[ch].width, rig[ch].height) for ch in CAMERAS], np.int64),
-                       make_transform(LIDAR_TRANSLATION, list(LIDAR_ROTATION.elements)))
 
 
 def open_world(dataroot: str | Path, version: str = "v1.0-synth") -> SimWorld:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coirl.datamodules.synth.cameras import LIDAR_TRANSLATION
+from coirl.datamodules.synth.rig import LIDAR_TRANSLATION
 from coirl.datamodules.synth.traffic import B_MAX, DT  # DT: the control step is the world's simulation step
 
 INTEGRATION_SUBSTEPS = 10

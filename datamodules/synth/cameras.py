@@ -1,4 +1,4 @@
-"""Camera rig (nuScenes-like calibration) and the numpy renderer.
+"""The numpy renderer of the camera rig (:mod:`.rig`).
 
 Rendering of one camera image:
   1. ground: every pixel ray below the horizon meets z = 0 at a point whose
@@ -13,27 +13,13 @@ Rendering of one camera image:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from pyquaternion import Quaternion
 
+from coirl.datamodules.synth.rig import LIDAR_TRANSLATION, Camera, camera_rig
 from coirl.datamodules.synth.world import World, _polys
 
-# nuScenes-like mounting (translation in the ego frame, yaw of the optical axis) and
-# intrinsics at 1600 x 900 (fx, cx, cy).
-CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, tuple[float, float, float]]] = {
-    "CAM_FRONT": ((1.70, 0.016, 1.51), 0.0, (1266.4, 816.3, 491.5)),
-    "CAM_FRONT_RIGHT": ((1.55, -0.493, 1.50), math.radians(-55.0), (1260.8, 807.9, 495.3)),
-    "CAM_FRONT_LEFT": ((1.52, 0.495, 1.51), math.radians(55.0), (1272.6, 826.6, 479.8)),
-    "CAM_BACK": ((0.028, 0.0035, 1.58), math.pi, (809.2, 829.2, 481.8)),
-    "CAM_BACK_LEFT": ((1.036, 0.485, 1.59), math.radians(110.0), (1256.7, 817.8, 451.9)),
-    "CAM_BACK_RIGHT": ((1.015, -0.480, 1.56), math.radians(-110.0), (1259.5, 807.3, 501.2)),
-}
-# LIDAR_TOP: x right, y forward, z up in its own frame; sensor -> ego is a -90 deg yaw.
-LIDAR_TRANSLATION = (0.943713, 0.0, 1.84023)
-LIDAR_ROTATION = Quaternion(axis=[0, 0, 1], angle=-math.pi / 2)
 EGO_BOX_OFFSET = LIDAR_TRANSLATION[0] + 0.5  # ego box centre ahead of the ego-frame origin (m)
 
 CLASS_COLOURS: dict[str, tuple[int, int, int]] = {  # BGR
@@ -47,36 +33,6 @@ CLASS_COLOURS: dict[str, tuple[int, int, int]] = {  # BGR
     "movable_object.trafficcone": (0, 110, 255),
 }
 FACE_SHADE = (0.95, 0.7, 0.55, 0.8, 1.15, 0.4)  # +x, -x, +y, -y, top, bottom
-
-
-@dataclass
-class Camera:
-    """One camera: sensor->ego rotation [3, 3], translation [3], intrinsic K [3, 3], image size."""
-
-    channel: str
-    R: np.ndarray
-    t: np.ndarray
-    K: np.ndarray
-    width: int
-    height: int
-
-    @property
-    def rotation_wxyz(self) -> list[float]:
-        return list(Quaternion(matrix=self.R).elements)
-
-
-def camera_rig(image_size: tuple[int, int]) -> dict[str, Camera]:
-    """The 6 cameras for images of ``image_size = (width, height)``; intrinsics scaled from 1600 x 900."""
-    W, H = image_size
-    base = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # cam (x r, y d, z f) -> ego
-    rig = {}
-    for ch, (t, yaw, (f, cx, cy)) in CAMERA_MOUNTS.items():
-        Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
-        sx, sy = W / 1600.0, H / 900.0
-        K = np.array([[f * sx, 0, cx * sx], [0, f * sx, cy * sy], [0, 0, 1.0]])
-        R = Quaternion(matrix=Rz @ base).rotation_matrix
-        rig[ch] = Camera(ch, R, np.array(t, float), K, W, H)
-    return rig
 
 
 class BevRaster:

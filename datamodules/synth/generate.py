@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from coirl.datamodules.synth.cameras import (
-    CLASS_COLOURS, EGO_BOX_OFFSET, LIDAR_ROTATION, LIDAR_TRANSLATION, BevRaster, Renderer, camera_rig)
+from coirl.datamodules.synth.cameras import CLASS_COLOURS, EGO_BOX_OFFSET, BevRaster, Renderer
 from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert
+from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
 from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
     CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
