@@ -17,8 +17,8 @@ import pytest
 import torch
 
 from coirl.cli import run
+from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy
 from coirl.sim.batch import ViewSpec, history_and_command
-from coirl.sim.frames import global_to_lidar, lidar_xy
 from coirl.sim.loop import Inputs, expert_rear_state, route_target, run_scene
 from coirl.sim.metrics import scene_metrics
 from coirl.sim.planners import Planner, expert_planner

@@ -340,6 +340,70 @@ def test_ground_texture_survives_the_demo_resolution():
 # ----------------------------------------------------------------------------- shared with coirl.sim
 
 
+def test_frames_are_the_written_calibration_chain():
+    """The world's frame maths (datamodules/synth/frames.py) is the chain a reader builds from the
+    tables: ego pose (rear axle) @ LIDAR_TOP's calibrated_sensor, within 1e-9 m; its offsets and round trips."""
+    from coirl.datamodules.prepare import make_transform
+    from coirl.datamodules.synth.frames import (EGO_BOX_OFFSET, centre_from_rear, global_to_lidar, lidar_to_global,
+                                                lidar_xy, plan_to_global, rear_from_centre)
+    from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
+
+    assert EGO_BOX_OFFSET == pytest.approx(0.943713 + 0.5, abs=1e-12)
+    # ego at the origin heading +x: the lidar 0.943713 m ahead; 10 m ahead of it is (0, 10), 5 m to its left (-5, 0)
+    np.testing.assert_allclose(lidar_xy(0.0, 0.0, 0.0), [0.943713, 0.0], atol=1e-12)
+    np.testing.assert_allclose(global_to_lidar([[10.943713, 0.0], [0.943713, 5.0]], (0.0, 0.0, 0.0)),
+                               [[0.0, 10.0], [-5.0, 0.0]], atol=1e-12)
+    lidar2ego = make_transform(LIDAR_TRANSLATION, LIDAR_ROTATION.elements)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pose = (rng.uniform(-3000, 3000), rng.uniform(-3000, 3000), rng.uniform(-math.pi, math.pi))
+        l2g = make_transform([pose[0], pose[1], 0.0], Quaternion(axis=[0, 0, 1], angle=pose[2]).elements) @ lidar2ego
+        pts = rng.uniform(-60, 60, (5, 2)) + np.asarray(pose[:2])
+        g2l = np.linalg.inv(l2g)
+        want = (np.c_[pts, np.zeros(5)] @ g2l[:3, :3].T + g2l[:3, 3])[:, :2]
+        np.testing.assert_allclose(global_to_lidar(pts, pose), want, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(lidar_to_global(global_to_lidar(pts, pose), pose), pts, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(lidar_xy(*pose), l2g[:2, 3], rtol=0, atol=1e-9)
+        cx, cy = centre_from_rear(*pose)
+        assert math.hypot(cx - pose[0], cy - pose[1]) == pytest.approx(EGO_BOX_OFFSET, abs=1e-9)
+        np.testing.assert_allclose(rear_from_centre(cx, cy, pose[2]), pose[:2], rtol=0, atol=1e-9)
+    # a plan of 1 m steps straight ahead, the ego heading global +y: the lidar now, then 1 m apart along +y
+    g = plan_to_global(np.array([[0.0, 1.0]] * 6), (0.0, 0.0, math.pi / 2))
+    np.testing.assert_allclose(g, np.stack([np.zeros(7), 0.943713 + np.arange(7.0)], 1), atol=1e-12)
+
+
+def test_written_ego_poses_timestamps_and_lidar_points_are_the_frames(world_root, nusc):
+    """Scene 1 as written: keyframe timestamps are keyframe_timestamp, ego_pose is rear_from_centre of
+    the re-simulated expert, exactly, and the LIDAR_TOP file holds one point per annotation with
+    points, at global_to_lidar of its centre."""
+    from coirl.datamodules.synth.frames import global_to_lidar, rear_from_centre
+    from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME, keyframe_timestamp, simulate_scene
+
+    meta = json.load(open(world_root / "synth_meta.json"))
+    plan = plan_scenes("demo", seed=3, scenes=4, keyframes=24, image_size=SIZE)[0]
+    sim = simulate_scene(plan, meta["scenes"][0]["attempts"] - 1)
+    assert len(sim.movers) == len(sim.agents) and sim.expert.n == (plan.keyframes - 1) * STEPS_PER_KEYFRAME + 1
+    assert sim.events == meta["scenes"][0]["events"] and sim.ego.tags == meta["scenes"][0]["ego"]
+    scene = next(s for s in nusc.scene if s["name"] == plan.name)
+    tok, kf, n_points = scene["first_sample_token"], 0, 0
+    while tok:
+        smp = nusc.get("sample", tok)
+        assert smp["timestamp"] == keyframe_timestamp(plan, kf)
+        sd = nusc.get("sample_data", smp["data"]["LIDAR_TOP"])
+        t = kf * STEPS_PER_KEYFRAME
+        yaw = float(sim.expert.yaw[t])
+        ox, oy = rear_from_centre(float(sim.expert.x[t]), float(sim.expert.y[t]), yaw)
+        assert nusc.get("ego_pose", sd["ego_pose_token"])["translation"][:2] == [ox, oy]
+        anns = [nusc.get("sample_annotation", a) for a in smp["anns"]]
+        centres = np.array([a["translation"][:2] for a in anns if a["num_lidar_pts"] > 0]).reshape(-1, 2)
+        pts = np.fromfile(world_root / sd["filename"], np.float32).reshape(-1, 5)
+        want = global_to_lidar(centres, (ox, oy, yaw)).astype(np.float32)
+        np.testing.assert_array_equal(np.sort(pts[:, :2], axis=0), np.sort(want, axis=0))
+        n_points += len(pts)
+        tok, kf = smp["next"], kf + 1
+    assert kf == plan.keyframes and n_points > 0
+
+
 def test_rig_calibration_projects_cam_fronts_axis_to_its_principal_point():
     """rig_calibration's lidar2img (the exporter's and the closed loop's): a point 20 m along CAM_FRONT's
     optical axis lands on the principal point of the scaled intrinsics, at depth 20 m."""

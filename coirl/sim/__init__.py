@@ -2,7 +2,8 @@
 
 The synthetic world keeps everything a closed loop needs in memory: its scenes are re-created
 from their plans (:mod:`.scenes`), the six cameras are re-rendered at any ego pose with the
-world's own renderer and calibration (:mod:`.render`), the planner's batch is built as the
+world's own renderer, rig and frame maths (:mod:`.render`; ``datamodules/synth``'s ``rig`` and
+``frames``, never re-typed here), the planner's batch is built as the
 DataModule builds it (:mod:`.batch`), the ego follows the plan with a kinematic bicycle model
 (:mod:`.tracker`), the agents replay their logs or react (:mod:`.agents`), and every scene is
 scored (:mod:`.metrics`, formulas in ``docs/closed_loop.md``). :mod:`.loop` is the loop,
@@ -12,14 +13,13 @@ Modules (one job each):
 
 ==========  ====================================================================
 scenes      open a synthetic world, re-create a scene (map, agents, expert route)
-frames      rear axle / lidar / box-centre poses and the lidar frame
 render      the world's renderer at a closed-loop ego pose (JPEG as on disk)
 batch       views, lidar2img, ego history and command exactly as the DataModule
 tracker     kinematic bicycle model and its plan tracker (named limits)
 planners    model (DeployedPlanner), expert, constant velocity, mean per command
 agents      log replay and reactive agents (the world's car-following model)
 metrics     collisions, drivable area, progress, TTC, comfort, PDM-style score
-loop        the 2 Hz closed loop with 10 Hz sub-steps
+loop        the 2 Hz closed loop with 10 Hz sub-steps, the route's arc length
 gif         animated BEV + front camera per scene
 cli         ``coirl sim`` (argument checks, table, JSON)
 ==========  ====================================================================

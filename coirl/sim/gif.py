@@ -15,8 +15,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from coirl.datamodules.synth.frames import centre_from_rear
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
-from coirl.sim.frames import centre_from_rear
 from coirl.sim.loop import SceneRun
 from coirl.sim.render import SceneRenderer
 

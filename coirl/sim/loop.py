@@ -28,16 +28,16 @@ import numpy as np
 import torch
 
 from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
-from coirl.datamodules.synth.cameras import EGO_BOX_OFFSET
+from coirl.datamodules.synth.frames import centre_from_rear, global_to_lidar, lidar_xy, plan_to_global, rear_from_centre
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
-from coirl.datamodules.synth.rig import LIDAR_TRANSLATION, Calibration
+from coirl.datamodules.synth.rig import Calibration
+from coirl.datamodules.synth.traffic import DT
 from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
 from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
-from coirl.sim.frames import centre_from_rear, global_to_lidar, lidar_xy, path_arclength, plan_to_global, rear_from_centre
 from coirl.sim.planners import Planner
 from coirl.sim.render import SceneRenderer, render_views, scene_renderer
 from coirl.sim.scenes import SimScene
-from coirl.sim.tracker import DT, Gains, Limits, track
+from coirl.sim.tracker import Gains, Limits, track
 
 FIRST_KEYFRAME = N_HISTORY
 AGENT_MODES = ("log", "reactive")
@@ -82,8 +82,7 @@ def route_target(scene: SimScene, pose: np.ndarray, t: int) -> np.ndarray:
     cx, cy = centre_from_rear(*pose[:3])
     s = float(path_arclength(route.xy, route.s, np.array([[cx, cy]]))[0]) + ahead
     x, y, yaw = (float(v) for v in route.pose(s))
-    back = EGO_BOX_OFFSET - LIDAR_TRANSLATION[0]  # box centre -> lidar, along the heading
-    return global_to_lidar(np.array([[x - back * math.cos(yaw), y - back * math.sin(yaw)]]), tuple(pose[:3]))[0]
+    return global_to_lidar(lidar_xy(*rear_from_centre(x, y, yaw), yaw)[None], tuple(pose[:3]))[0]
 
 
 def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) -> np.ndarray:
@@ -95,10 +94,23 @@ def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) ->
     last = e.n - 1
     s = np.where(steps <= last, e.s[np.minimum(steps, last)], e.s[last] + e.v[last] * (steps - last) * DT)
     cx, cy, yaw = scene.route.pose(s)
-    rx, ry = rear_from_centre(cx, cy, yaw)
-    pts = np.stack([lidar_xy(a, b, c) for a, b, c in zip(rx, ry, yaw)])
+    pts = np.stack([lidar_xy(*rear_from_centre(a, b, c), c) for a, b, c in zip(cx, cy, yaw)])
     loc = np.concatenate([np.zeros((1, 2)), global_to_lidar(pts, tuple(pose[:3]))])
     return np.diff(loc, axis=0)
+
+
+def path_arclength(path_xy: np.ndarray, path_s: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Arc length ``[K]`` of the nearest point of the polyline ``path_xy [J, 2]`` (arc lengths
+    ``path_s [J]``) to each point of ``xy [K, 2]`` (continuous: the foot on the nearest segment)."""
+    a, ab = path_xy[:-1], np.diff(path_xy, axis=0)
+    L2 = np.maximum((ab ** 2).sum(1), 1e-12)
+    out = []
+    for p in np.asarray(xy, float).reshape(-1, 2):
+        u = np.clip(((p - a) * ab).sum(1) / L2, 0.0, 1.0)
+        d2 = ((a + u[:, None] * ab - p) ** 2).sum(1)
+        j = int(np.argmin(d2))
+        out.append(path_s[j] + u[j] * (path_s[j + 1] - path_s[j]))
+    return np.asarray(out)
 
 
 @dataclass

@@ -24,10 +24,10 @@ import math
 import numpy as np
 import shapely
 
+from coirl.datamodules.synth.frames import centre_from_rear
 from coirl.datamodules.synth.traffic import DT
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
-from coirl.sim.frames import path_arclength
-from coirl.sim.loop import SceneRun
+from coirl.sim.loop import SceneRun, path_arclength
 
 STOPPED_SPEED = 0.05  # m/s: an ego slower than this is not at fault for a collision, and has no TTC
 DRIVABLE_TOLERANCE = 0.05  # m, as verify_expert
@@ -47,8 +47,6 @@ STATIC_PREFIX = "movable_object."  # barriers, cones: the half-penalty class of 
 
 def _ego_boxes(run: SceneRun, sl: slice) -> tuple[np.ndarray, ...]:
     """Ego box centre x, y, yaw, v ``[T]`` and corners ``[T, 4, 2]`` over the steps ``sl``."""
-    from coirl.sim.frames import centre_from_rear
-
     e = run.ego[sl]
     cx, cy = np.array([centre_from_rear(*r[:3]) for r in e]).T
     return cx, cy, e[:, 2], e[:, 3], box_corners(cx, cy, e[:, 2], EGO_LENGTH, EGO_WIDTH)

@@ -18,9 +18,9 @@ import numpy as np
 
 from coirl.datamodules.schema import CAMERAS
 from coirl.datamodules.synth.cameras import CLASS_COLOURS, BevRaster, Renderer
+from coirl.datamodules.synth.frames import lidar_xy
 from coirl.datamodules.synth.rig import camera_rig
 from coirl.sim.agents import AgentTracks
-from coirl.sim.frames import lidar_xy
 from coirl.sim.scenes import SimScene
 
 JPEG_QUALITY = 90  # generate_scene writes the camera files with cv2.IMWRITE_JPEG_QUALITY 90

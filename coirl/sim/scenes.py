@@ -29,13 +29,13 @@ import numpy as np
 from coirl.datamodules.cache import DataError
 from coirl.datamodules.prepare import make_transform
 from coirl.datamodules.schema import CAMERAS
+from coirl.datamodules.synth.frames import rear_from_centre
 from coirl.datamodules.synth.generate import (PRESETS, STEPS_PER_KEYFRAME, WORLD_VERSION, ScenePlan, keyframe_timestamp,
                                               plan_scenes, simulate_scene)
 from coirl.datamodules.synth.rig import Calibration, rig_calibration
 from coirl.datamodules.synth.traffic import Mover, Traj
 from coirl.datamodules.synth.world import Path as RoutePath, World
 from coirl.datamodules.synth.writer import LIDAR_CHANNEL
-from coirl.sim.frames import rear_from_centre
 
 SCENE_CACHE_FORMAT = 1  # bump when SimScene (or what it holds) changes: old pickles are ignored
 

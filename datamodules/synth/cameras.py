@@ -17,10 +17,9 @@ import math
 import cv2
 import numpy as np
 
-from coirl.datamodules.synth.rig import LIDAR_TRANSLATION, Camera, camera_rig
+from coirl.datamodules.synth.rig import Camera, camera_rig
 from coirl.datamodules.synth.world import World, _polys
 
-EGO_BOX_OFFSET = LIDAR_TRANSLATION[0] + 0.5  # ego box centre ahead of the ego-frame origin (m)
 
 CLASS_COLOURS: dict[str, tuple[int, int, int]] = {  # BGR
     "vehicle.car": (50, 50, 210),

@@ -7,7 +7,7 @@ yields (stops before the conflict point) to pedestrians on crossings and to
 vehicles that will cross its corridor (:func:`coirl.datamodules.synth.traffic.drive`).
 
 The ego box is the evaluation protocol's 4.084 m x 1.85 m (:data:`coirl.geometry.EGO_LENGTH`, ``EGO_WIDTH``),
-centred :data:`~coirl.datamodules.synth.cameras.EGO_BOX_OFFSET` m ahead of the
+centred :data:`~coirl.datamodules.synth.frames.EGO_BOX_OFFSET` m ahead of the
 ego-frame origin; the simulated state is that box centre.
 """
 

@@ -25,8 +25,9 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from coirl.datamodules.synth.cameras import CLASS_COLOURS, EGO_BOX_OFFSET, BevRaster, Renderer
+from coirl.datamodules.synth.cameras import CLASS_COLOURS, BevRaster, Renderer
 from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert
+from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
 from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
 from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
@@ -491,12 +492,12 @@ def simulate_scene(plan: ScenePlan, attempt: int = 0) -> SceneSimulation:
     return SceneSimulation(world, ego_tr, ego, agent_movers, agents, placed)
 
 
-def visibility_fractions(t: int, lidar_xy, agents: list[Traj], idx: list[int]) -> np.ndarray:
+def visibility_fractions(t: int, lidar, agents: list[Traj], idx: list[int]) -> np.ndarray:
     """Per agent in ``idx``: fraction of 3 rays from the lidar (to its centre and two side points)
     not blocked by a nearer agent taller than 1 m (angular-interval test).  Returns [len(idx)]."""
     if not idx:
         return np.zeros(0)
-    lx, ly = lidar_xy
+    lx, ly = lidar
     X = np.array([agents[i].x[t] for i in idx]) - lx
     Y = np.array([agents[i].y[t] for i in idx]) - ly
     size = np.array([agents[i].size for i in idx])
@@ -541,16 +542,16 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
         ts = keyframe_timestamp(plan, kf)
-        cx, cy, yaw = float(ego_tr.x[t]), float(ego_tr.y[t]), float(ego_tr.yaw[t])
-        ox, oy = cx - EGO_BOX_OFFSET * math.cos(yaw), cy - EGO_BOX_OFFSET * math.sin(yaw)
-        lidar_xy = (ox + LIDAR_TRANSLATION[0] * math.cos(yaw), oy + LIDAR_TRANSLATION[0] * math.sin(yaw))
+        yaw = float(ego_tr.yaw[t])
+        ox, oy = rear_from_centre(float(ego_tr.x[t]), float(ego_tr.y[t]), yaw)
+        lidar = lidar_xy(ox, oy, yaw)
         anns, boxes = [], []
         present = [i for i, a in enumerate(agents) if a.present[t]]
-        fracs = dict(zip(present, visibility_fractions(t, lidar_xy, agents, present)))
+        fracs = dict(zip(present, visibility_fractions(t, lidar, agents, present)))
         for i in present:
             m, a = movers[i], agents[i]
             ax, ay = float(a.x[t]), float(a.y[t])
-            d = math.hypot(ax - lidar_xy[0], ay - lidar_xy[1])
+            d = math.hypot(ax - lidar[0], ay - lidar[1])
             if d < 130:
                 col = tuple(int(min(255, c * tint[i])) for c in CLASS_COLOURS[m.category])
                 boxes.append({"x": ax, "y": ay, "yaw": float(a.yaw[t]), "length": a.size[0], "width": a.size[1],
@@ -587,13 +588,9 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
         fn = f"samples/{LIDAR_CHANNEL}/{plan.name}__{LIDAR_CHANNEL}__{ts}.pcd.bin"
         p = root / fn
         p.parent.mkdir(parents=True, exist_ok=True)
-        c, s = math.cos(yaw), math.sin(yaw)
-        pts = []
-        for an in anns:
-            if an["num_lidar_pts"] > 0:
-                dx, dy = an["translation"][0] - lidar_xy[0], an["translation"][1] - lidar_xy[1]
-                fwd, left = c * dx + s * dy, -s * dx + c * dy
-                pts.append([-left, fwd, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0])
+        seen = [an for an in anns if an["num_lidar_pts"] > 0]  # one placeholder point per annotation with points
+        xy = global_to_lidar([an["translation"][:2] for an in seen], (ox, oy, yaw))
+        pts = [[x, y, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0] for (x, y), an in zip(xy, seen)]
         np.asarray(pts, np.float32).reshape(-1, 5).tofile(p)
         files[LIDAR_CHANNEL] = fn
         frames.append({"timestamp": ts, "ego_translation": [ox, oy, 0.0], "ego_rotation": _quat_yaw(yaw),
@@ -614,7 +611,8 @@ def _worker(args):
 
 
 def keyframe_commands(frames: list[dict]) -> list[int]:
-    """VAD command per keyframe (REFERENCE s.3) from the written ego poses (0 right, 1 left, 2 straight)."""
+    """VAD's command per keyframe (the VAD / ST-P3 evaluation protocol) from the written ego poses, as a reader
+    (``prepare``) derives it: 0 right, 1 left, 2 straight."""
     from coirl.datamodules.schema import N_FUTURE, command_from_future
 
     lid = []
