@@ -420,3 +420,28 @@ def test_rig_calibration_projects_cam_fronts_axis_to_its_principal_point():
     np.testing.assert_allclose([u / z, v / z, z], [cx * 400 / 1600, cy * 224 / 900, 20.0], atol=1e-6)
     assert calib.differences(rig_calibration((400, 224))) == []
     assert calib.differences(rig_calibration((192, 112)))[0] == "CAM_FRONT is 400x224 here, 192x112 there"
+
+
+def test_scene_renderer_draws_after_the_raster_and_frame_boxes_keep_130_m():
+    """render_setup: one colour tint per agent, drawn after the ground texture, the same for any
+    channel subset; frame_boxes keeps the agents within 130 m of the lidar, in order."""
+    from coirl.datamodules.synth.render_setup import BOX_RANGE, JPEG_QUALITY, frame_boxes, scene_renderer
+    from coirl.datamodules.synth.rig import CAMERA_MOUNTS
+
+    world = build_world(np.random.default_rng(0), CITIES["boston-seaport"], "left", (2000.0, 2000.0), 0.3, 120.0, 150.0)
+    cats = ["vehicle.car", "human.pedestrian.adult", "vehicle.car"]
+    sr = scene_renderer(world, 5, (64, 36), cats)
+    assert sr.channels == tuple(CAMERA_MOUNTS) and len(sr.colours) == 3
+    front = scene_renderer(world, 5, (64, 36), cats, channels=("CAM_FRONT",))
+    assert front.channels == ("CAM_FRONT",) and front.colours == sr.colours
+    assert np.array_equal(front.raster.img, sr.raster.img)
+    for cat, col in zip(cats, sr.colours):  # tint in [0.8, 1.15], clipped at 255
+        assert all(int(c * 0.8) <= k <= min(255, int(c * 1.15)) for c, k in zip(CLASS_COLOURS[cat], col)), (cat, col)
+    assert sr.colours[0] != sr.colours[2]
+    assert scene_renderer(world, 6, (64, 36), cats).colours != sr.colours  # the scene's seed draws them
+    car, ped = (4.6, 1.9, 1.65), (0.7, 0.65, 1.75)
+    agents = [(0, 2100.0, 2000.0, 0.5, car), (2, 2000.0, 2130.5, 0.0, car), (1, 1871.0, 2000.0, 0.0, ped)]
+    boxes = frame_boxes(agents, sr.colours, (2000.0, 2000.0))
+    assert boxes == [{"x": 2100.0, "y": 2000.0, "yaw": 0.5, "length": 4.6, "width": 1.9, "height": 1.65, "colour": sr.colours[0]},
+                     {"x": 1871.0, "y": 2000.0, "yaw": 0.0, "length": 0.7, "width": 0.65, "height": 1.75, "colour": sr.colours[1]}]
+    assert (BOX_RANGE, JPEG_QUALITY) == (130.0, 90)

@@ -2,8 +2,8 @@
 
 The synthetic world keeps everything a closed loop needs in memory: its scenes are re-created
 from their plans (:mod:`.scenes`), the six cameras are re-rendered at any ego pose with the
-world's own renderer, rig and frame maths (:mod:`.render`; ``datamodules/synth``'s ``rig`` and
-``frames``, never re-typed here), the planner's batch is built as the
+world's own renderer set-up, rig and frame maths (:mod:`.render`; ``datamodules/synth``'s
+``render_setup``, ``rig``, ``frames``, never re-typed here), the planner's batch is built as the
 DataModule builds it (:mod:`.batch`), the ego follows the plan with a kinematic bicycle model
 (:mod:`.tracker`), the agents replay their logs or react (:mod:`.agents`), and every scene is
 scored (:mod:`.metrics`, formulas in ``docs/closed_loop.md``). :mod:`.loop` is the loop,

@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from coirl.datamodules.synth.frames import centre_from_rear
+from coirl.datamodules.synth.render_setup import SceneRenderer
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 from coirl.sim.loop import SceneRun
-from coirl.sim.render import SceneRenderer
 
 BEV_PX = 240
 BEV_M = 60.0

@@ -30,12 +30,13 @@ import torch
 from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
 from coirl.datamodules.synth.frames import centre_from_rear, global_to_lidar, lidar_xy, plan_to_global, rear_from_centre
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
+from coirl.datamodules.synth.render_setup import SceneRenderer
 from coirl.datamodules.synth.rig import Calibration
 from coirl.datamodules.synth.traffic import DT
 from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
 from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
 from coirl.sim.planners import Planner
-from coirl.sim.render import SceneRenderer, render_views, scene_renderer
+from coirl.sim.render import render_views, scene_renderer
 from coirl.sim.scenes import SimScene
 from coirl.sim.tracker import Gains, Limits, track
 

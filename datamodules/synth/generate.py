@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from coirl.datamodules.synth.cameras import CLASS_COLOURS, BevRaster, Renderer
 from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert
 from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
+from coirl.datamodules.synth.render_setup import JPEG_QUALITY, frame_boxes, scene_renderer
 from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
 from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
@@ -531,31 +531,24 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     else:
         raise ExpertError(f"{plan.name}: expert checks failed {max_attempts} times: " + " | ".join(errors))
     world, ego_tr, ego, movers, agents, placed = sim.world, sim.expert, sim.ego, sim.movers, sim.agents, sim.events
-    rng = np.random.default_rng([plan.seed, 99])
-    rig = camera_rig(plan.image_size)
-    st = world.style
-    raster = BevRaster(world, rng)
-    renderer = Renderer(rig, st.sky_top, st.sky_horizon, st.sky_horizon)
+    sr = scene_renderer(world, plan.seed, plan.image_size, [m.category for m in movers])
     root = FsPath(root)
     frames = []
-    tint = {i: float(rng.uniform(0.8, 1.15)) for i in range(len(agents))}
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
         ts = keyframe_timestamp(plan, kf)
         yaw = float(ego_tr.yaw[t])
         ox, oy = rear_from_centre(float(ego_tr.x[t]), float(ego_tr.y[t]), yaw)
         lidar = lidar_xy(ox, oy, yaw)
-        anns, boxes = [], []
+        anns = []
         present = [i for i, a in enumerate(agents) if a.present[t]]
+        boxes = frame_boxes(((i, agents[i].x[t], agents[i].y[t], agents[i].yaw[t], agents[i].size) for i in present),
+                            sr.colours, lidar)
         fracs = dict(zip(present, visibility_fractions(t, lidar, agents, present)))
         for i in present:
             m, a = movers[i], agents[i]
             ax, ay = float(a.x[t]), float(a.y[t])
             d = math.hypot(ax - lidar[0], ay - lidar[1])
-            if d < 130:
-                col = tuple(int(min(255, c * tint[i])) for c in CLASS_COLOURS[m.category])
-                boxes.append({"x": ax, "y": ay, "yaw": float(a.yaw[t]), "length": a.size[0], "width": a.size[1],
-                              "height": a.size[2], "colour": col})
             if d > ANNOTATION_RANGE:
                 continue
             f = float(fracs[i])
@@ -576,13 +569,13 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
             anns.append({"agent": i, "category": m.category, "translation": [ax, ay, H / 2],
                          "size": [Wd, L, H], "rotation": _quat_yaw(float(a.yaw[t])), "visibility": vis,
                          "num_lidar_pts": n_lidar, "num_radar_pts": n_radar, "attribute": attr})
-        imgs = renderer.render(raster, (ox, oy), yaw, boxes)
+        imgs = sr.renderer.render(sr.raster, (ox, oy), yaw, boxes)
         files = {}
         for ch in CAMERA_CHANNELS:
             fn = f"samples/{ch}/{plan.name}__{ch}__{ts}.jpg"
             p = root / fn
             p.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, 90]):
+            if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
                 raise OSError(f"cv2.imwrite failed for {p}")
             files[ch] = fn
         fn = f"samples/{LIDAR_CHANNEL}/{plan.name}__{LIDAR_CHANNEL}__{ts}.pcd.bin"
