@@ -24,13 +24,13 @@ import math
 import numpy as np
 import shapely
 
+from coirl.datamodules.synth.expert import DRIVABLE_TOLERANCE
 from coirl.datamodules.synth.frames import centre_from_rear
 from coirl.datamodules.synth.traffic import DT
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 from coirl.sim.loop import SceneRun, path_arclength
 
 STOPPED_SPEED = 0.05  # m/s: an ego slower than this is not at fault for a collision, and has no TTC
-DRIVABLE_TOLERANCE = 0.05  # m, as verify_expert
 MIN_EXPERT_PROGRESS = 5.0  # m (NAVSIM's threshold)
 TTC_HORIZON = 1.0  # s
 TTC_STEP = 0.1  # s

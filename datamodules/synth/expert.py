@@ -20,6 +20,8 @@ from coirl.datamodules.synth.traffic import DT, Mover, Traj
 from coirl.datamodules.synth.world import Path
 from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 
+DRIVABLE_TOLERANCE = 0.05  # m: the ego box may leave the drivable area by this much
+
 
 class ExpertError(RuntimeError):
     """The expert overlapped an agent or left the drivable area."""
@@ -52,7 +54,7 @@ def verify_expert(ego: Traj, agents: list[Traj], drivable, every: int = 1) -> li
 
     Checks, at every ``every``-th step where the ego exists: no overlap of the ego
     box with any present agent box (separating axes), and the ego box inside the
-    drivable area (5 cm tolerance).
+    drivable area (:data:`DRIVABLE_TOLERANCE`).
     """
     idx = np.nonzero(ego.present)[0][::every]
     if len(idx) == 0:
@@ -66,7 +68,7 @@ def verify_expert(ego: Traj, agents: list[Traj], drivable, every: int = 1) -> li
             t = int(idx[np.argmax(hit)])
             problems.append(f"ego overlaps agent {k} at t={t * DT:.1f}s")
     polys = shapely.polygons(eb)
-    inside = shapely.contains(drivable.buffer(0.05), polys)
+    inside = shapely.contains(drivable.buffer(DRIVABLE_TOLERANCE), polys)
     if not inside.all():
         t = int(idx[np.argmin(inside)])
         problems.append(f"ego leaves the drivable area at t={t * DT:.1f}s")
