@@ -316,7 +316,7 @@ def test_road_class_sets_lanes_markings_and_limit(location):
         assert all(limit * 0.9 <= a.speed_limit <= limit for a in world.arms.values())
     assert centre_style(st, 0) == "dashed"
     plan = next(p for p in plan_scenes("demo", seed=3) if p.location == location)
-    _, ego_tr, *_ = simulate_scene(plan)
+    ego_tr = simulate_scene(plan).expert
     limit = st.speed_limits[plan.road_class]
     assert 0.92 * limit - 1e-6 <= ego_tr.v[0] <= limit + 1e-6
 
@@ -335,3 +335,113 @@ def test_ground_texture_survives_the_demo_resolution():
     blocks = a[..., 0].reshape(40, 6, 60, 6).mean((1, 3))
     assert blocks.std() > 0.5 * TEXTURE_COARSE_STD
     assert abs(float(a.mean())) < 2.0
+
+
+# ----------------------------------------------------------------------------- shared with coirl.sim
+
+
+def test_frames_are_the_written_calibration_chain():
+    """The world's frame maths (datamodules/synth/frames.py) is the chain a reader builds from the
+    tables: ego pose (rear axle) @ LIDAR_TOP's calibrated_sensor, within 1e-9 m; its offsets and round trips."""
+    from coirl.datamodules.prepare import make_transform
+    from coirl.datamodules.synth.frames import (EGO_BOX_OFFSET, centre_from_rear, global_to_lidar, lidar_to_global,
+                                                lidar_xy, plan_to_global, rear_from_centre)
+    from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION
+
+    assert EGO_BOX_OFFSET == pytest.approx(0.943713 + 0.5, abs=1e-12)
+    # ego at the origin heading +x: the lidar 0.943713 m ahead; 10 m ahead of it is (0, 10), 5 m to its left (-5, 0)
+    np.testing.assert_allclose(lidar_xy(0.0, 0.0, 0.0), [0.943713, 0.0], atol=1e-12)
+    np.testing.assert_allclose(global_to_lidar([[10.943713, 0.0], [0.943713, 5.0]], (0.0, 0.0, 0.0)),
+                               [[0.0, 10.0], [-5.0, 0.0]], atol=1e-12)
+    lidar2ego = make_transform(LIDAR_TRANSLATION, LIDAR_ROTATION.elements)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pose = (rng.uniform(-3000, 3000), rng.uniform(-3000, 3000), rng.uniform(-math.pi, math.pi))
+        l2g = make_transform([pose[0], pose[1], 0.0], Quaternion(axis=[0, 0, 1], angle=pose[2]).elements) @ lidar2ego
+        pts = rng.uniform(-60, 60, (5, 2)) + np.asarray(pose[:2])
+        g2l = np.linalg.inv(l2g)
+        want = (np.c_[pts, np.zeros(5)] @ g2l[:3, :3].T + g2l[:3, 3])[:, :2]
+        np.testing.assert_allclose(global_to_lidar(pts, pose), want, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(lidar_to_global(global_to_lidar(pts, pose), pose), pts, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(lidar_xy(*pose), l2g[:2, 3], rtol=0, atol=1e-9)
+        cx, cy = centre_from_rear(*pose)
+        assert math.hypot(cx - pose[0], cy - pose[1]) == pytest.approx(EGO_BOX_OFFSET, abs=1e-9)
+        np.testing.assert_allclose(rear_from_centre(cx, cy, pose[2]), pose[:2], rtol=0, atol=1e-9)
+    # a plan of 1 m steps straight ahead, the ego heading global +y: the lidar now, then 1 m apart along +y
+    g = plan_to_global(np.array([[0.0, 1.0]] * 6), (0.0, 0.0, math.pi / 2))
+    np.testing.assert_allclose(g, np.stack([np.zeros(7), 0.943713 + np.arange(7.0)], 1), atol=1e-12)
+
+
+def test_written_ego_poses_timestamps_and_lidar_points_are_the_frames(world_root, nusc):
+    """Scene 1 as written: keyframe timestamps are keyframe_timestamp, ego_pose is rear_from_centre of
+    the re-simulated expert, exactly, and the LIDAR_TOP file holds one point per annotation with
+    points, at global_to_lidar of its centre."""
+    from coirl.datamodules.synth.frames import global_to_lidar, rear_from_centre
+    from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME, keyframe_timestamp, simulate_scene
+
+    meta = json.load(open(world_root / "synth_meta.json"))
+    plan = plan_scenes("demo", seed=3, scenes=4, keyframes=24, image_size=SIZE)[0]
+    sim = simulate_scene(plan, meta["scenes"][0]["attempts"] - 1)
+    assert len(sim.movers) == len(sim.agents) and sim.expert.n == (plan.keyframes - 1) * STEPS_PER_KEYFRAME + 1
+    assert sim.events == meta["scenes"][0]["events"] and sim.ego.tags == meta["scenes"][0]["ego"]
+    scene = next(s for s in nusc.scene if s["name"] == plan.name)
+    tok, kf, n_points = scene["first_sample_token"], 0, 0
+    while tok:
+        smp = nusc.get("sample", tok)
+        assert smp["timestamp"] == keyframe_timestamp(plan, kf)
+        sd = nusc.get("sample_data", smp["data"]["LIDAR_TOP"])
+        t = kf * STEPS_PER_KEYFRAME
+        yaw = float(sim.expert.yaw[t])
+        ox, oy = rear_from_centre(float(sim.expert.x[t]), float(sim.expert.y[t]), yaw)
+        assert nusc.get("ego_pose", sd["ego_pose_token"])["translation"][:2] == [ox, oy]
+        anns = [nusc.get("sample_annotation", a) for a in smp["anns"]]
+        centres = np.array([a["translation"][:2] for a in anns if a["num_lidar_pts"] > 0]).reshape(-1, 2)
+        pts = np.fromfile(world_root / sd["filename"], np.float32).reshape(-1, 5)
+        want = global_to_lidar(centres, (ox, oy, yaw)).astype(np.float32)
+        np.testing.assert_array_equal(np.sort(pts[:, :2], axis=0), np.sort(want, axis=0))
+        n_points += len(pts)
+        tok, kf = smp["next"], kf + 1
+    assert kf == plan.keyframes and n_points > 0
+
+
+def test_rig_calibration_projects_cam_fronts_axis_to_its_principal_point():
+    """rig_calibration's lidar2img (the exporter's and the closed loop's): a point 20 m along CAM_FRONT's
+    optical axis lands on the principal point of the scaled intrinsics, at depth 20 m."""
+    from coirl.datamodules.schema import CAMERAS
+    from coirl.datamodules.synth.rig import CAMERA_MOUNTS, LIDAR_TRANSLATION, rig_calibration
+
+    calib = rig_calibration((400, 224))
+    l2i = calib.lidar2img()
+    assert l2i.shape == (6, 4, 4) and calib.size.tolist() == [[400, 224]] * 6
+    (tx, ty, tz), _, (_, cx, cy) = CAMERA_MOUNTS["CAM_FRONT"]
+    ego = np.array([tx + 20.0, ty, tz])  # ego frame (x forward, y left); the lidar's x is the ego's right
+    p = np.array([-(ego[1] - LIDAR_TRANSLATION[1]), ego[0] - LIDAR_TRANSLATION[0], ego[2] - LIDAR_TRANSLATION[2], 1.0])
+    u, v, z, _ = l2i[CAMERAS.index("CAM_FRONT")] @ p
+    np.testing.assert_allclose([u / z, v / z, z], [cx * 400 / 1600, cy * 224 / 900, 20.0], atol=1e-6)
+    assert calib.differences(rig_calibration((400, 224))) == []
+    assert calib.differences(rig_calibration((192, 112)))[0] == "CAM_FRONT is 400x224 here, 192x112 there"
+
+
+def test_scene_renderer_draws_after_the_raster_and_frame_boxes_keep_130_m():
+    """render_setup: one colour tint per agent, drawn after the ground texture, the same for any
+    channel subset; frame_boxes keeps the agents within 130 m of the lidar, in order."""
+    from coirl.datamodules.synth.render_setup import BOX_RANGE, JPEG_QUALITY, frame_boxes, scene_renderer
+    from coirl.datamodules.synth.rig import CAMERA_MOUNTS
+
+    world = build_world(np.random.default_rng(0), CITIES["boston-seaport"], "left", (2000.0, 2000.0), 0.3, 120.0, 150.0)
+    cats = ["vehicle.car", "human.pedestrian.adult", "vehicle.car"]
+    sr = scene_renderer(world, 5, (64, 36), cats)
+    assert sr.channels == tuple(CAMERA_MOUNTS) and len(sr.colours) == 3
+    front = scene_renderer(world, 5, (64, 36), cats, channels=("CAM_FRONT",))
+    assert front.channels == ("CAM_FRONT",) and front.colours == sr.colours
+    assert np.array_equal(front.raster.img, sr.raster.img)
+    for cat, col in zip(cats, sr.colours):  # tint in [0.8, 1.15], clipped at 255
+        assert all(int(c * 0.8) <= k <= min(255, int(c * 1.15)) for c, k in zip(CLASS_COLOURS[cat], col)), (cat, col)
+    assert sr.colours[0] != sr.colours[2]
+    assert scene_renderer(world, 6, (64, 36), cats).colours != sr.colours  # the scene's seed draws them
+    car, ped = (4.6, 1.9, 1.65), (0.7, 0.65, 1.75)
+    agents = [(0, 2100.0, 2000.0, 0.5, car), (2, 2000.0, 2130.5, 0.0, car), (1, 1871.0, 2000.0, 0.0, ped)]
+    boxes = frame_boxes(agents, sr.colours, (2000.0, 2000.0))
+    assert boxes == [{"x": 2100.0, "y": 2000.0, "yaw": 0.5, "length": 4.6, "width": 1.9, "height": 1.65, "colour": sr.colours[0]},
+                     {"x": 1871.0, "y": 2000.0, "yaw": 0.0, "length": 0.7, "width": 0.65, "height": 1.75, "colour": sr.colours[1]}]
+    assert (BOX_RANGE, JPEG_QUALITY) == (130.0, 90)

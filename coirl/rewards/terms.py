@@ -1,6 +1,7 @@
-"""Per-step rewards of sampled trajectories and the actors' competition score.
+"""Per-step rewards of sampled trajectories (paper section 3.3, eq. 3.3).
 
-Reward of step t (REFERENCE section 2, **Decision**; paper section 3.3, eq. 3.3):
+Reward of step t (the project's decision: exact box overlap and a map term where the
+authors' release uses the ST-P3 raster check and a range box):
 
     r_t = imitation_t x collision_t x map_t x range_t x ego_fut_masks_t
 
@@ -40,12 +41,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from coirl.datamodules.schema import AGENT_HUMAN, AGENT_VEHICLE
-from coirl.rewards.geometry import box_sample_points, boxes_overlap, ego_boxes_from_plan, points_in_bev, position_errors
+from coirl.geometry import (COLLISION_AGENTS, EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, box_sample_points,
+                            boxes_overlap, ego_boxes_from_plan, points_in_bev)
 
 _BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
-COLLISION_AGENTS: tuple[str, ...] = ("metric", "vehicle_human", "all")
-COMPETITION_SCORES: tuple[str, ...] = ("release", "reward", "l2")
 
 
 @dataclass
@@ -66,9 +65,9 @@ class RewardConfig:
     range_steps: int = 4
     ignore_expert_collisions: bool = True
     ignore_expert_off_road: bool = True  # map term 1 where the expert's box leaves the drivable area
-    ego_length: float = 4.084
-    ego_width: float = 1.85
-    ego_forward_offset: float = 0.5
+    ego_length: float = EGO_LENGTH
+    ego_width: float = EGO_WIDTH
+    ego_forward_offset: float = EGO_FORWARD_OFFSET
     backend: str = "torch"  # "torch" (batched) or "fcl" (python-fcl reference loop, CPU, slow)
 
     def __post_init__(self) -> None:
@@ -108,7 +107,7 @@ def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Ten
 
     Each 2D box becomes an ``fcl.Box(length, width, 2 m)`` at z = 1 m rotated
     about z by its yaw; fcl counts touching boxes as colliding, like
-    :func:`coirl.rewards.geometry.boxes_overlap`.  One fcl object is built per
+    :func:`coirl.geometry.boxes_overlap`.  One fcl object is built per
     input box (not per pair), then ``fcl.collide`` runs on every broadcast pair.
 
     Args:
@@ -135,32 +134,6 @@ def boxes_overlap_fcl(a: Tensor, b: Tensor, active: Tensor | None = None) -> Ten
         if on:
             out[k] = fcl.collide(objs_a[i], objs_b[j], request, fcl.CollisionResult()) > 0
     return torch.tensor(out, dtype=torch.bool, device=a.device).reshape(shape)
-
-
-def agent_mask(batch: dict, agents: str = "metric") -> Tensor:
-    """``bool [B, A, n]``: the agents, and their future steps, that a collision check uses.
-
-    Always: the agent exists (``agent_valid``) and has a box at step t
-    (``agent_fut_masks``).  ``agents``:
-
-    - ``"metric"``: the planning metric's agents (REFERENCE section 3):
-      ``agent_eval_mask`` (lidar + radar points > 0, centre within the
-      15 x 30 m evaluation range at T) and class vehicle or human.  The
-      release's reward and competition score use the same set.
-    - ``"vehicle_human"``: every vehicle and human, no range or points filter.
-    - ``"all"``: every agent, barriers and cones included.
-    """
-    if agents not in COLLISION_AGENTS:
-        raise ValueError(f"agent_mask: agents (RewardConfig.collision_agents) must be one of {COLLISION_AGENTS}, got {agents!r}")
-    keys = ("agent_valid", "agent_fut_masks") + {"metric": ("agent_cls", "agent_eval_mask"), "vehicle_human": ("agent_cls",), "all": ()}[agents]
-    _require(batch, keys, f"agent_mask(agents={agents!r})")
-    keep = batch["agent_valid"].bool()
-    if agents != "all":
-        cls = batch["agent_cls"]
-        keep = keep & ((cls == AGENT_VEHICLE) | (cls == AGENT_HUMAN))
-    if agents == "metric":
-        keep = keep & batch["agent_eval_mask"].bool()
-    return keep[..., None] & (batch["agent_fut_masks"] > 0)
 
 
 def collision_flags(ego_boxes: Tensor, agent_boxes: Tensor, agent_valid: Tensor, backend: str = "torch") -> Tensor:
@@ -258,63 +231,3 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
     for value in terms.values():
         reward = reward * value
     return {"reward": reward, **terms}
-
-
-def competition_score(
-    traj: Tensor, batch: dict, cfg: RewardConfig | None = None, kind: str = "release", collision_protocol: str = "raster"
-) -> Tensor:
-    """Per-sample score of an actor's mean trajectory for the competition (paper section 3.4).
-
-    Args:
-        traj: ``[B, n, 2]`` per-step displacements (the actor's mean plan).
-        batch: the schema batch.
-        cfg: the reward configuration (``kind="reward"`` only).
-        kind:
-
-            - ``"release"`` (the release's ``CompetitiveLearningMachine.give_score``,
-              the scale the thresholds 1 / 10 were calibrated on):
-              ``[no collision at any step] x (1/n) sum_t mask_t exp(-||d_t - d_t^e||)``
-              on per-step displacements ``d``; the sum runs over the n steps and
-              masked steps add 0 (the release's ``mean`` over all n).  The
-              collision is the planning metric's (:func:`coirl.metrics.planning_errors`,
-              ``collision_protocol`` "raster": the ST-P3 raster, as the release):
-              its agents (vehicles and humans of the metric), steps where the
-              expert collides exempt, and only for samples with
-              ``fut_valid_flag`` (the release checks no collision otherwise).
-            - ``"reward"``: mean over valid steps of the training reward of ``cfg``.
-            - ``"l2"`` (ours, not the paper's): minus the mean over valid steps of
-              the position error ||p_t - p_t^e|| in metres, the planning metric's
-              L2.  exp(-||p_t - p_t^e||) saturates for errors of metres, so the
-              reward score favours a plan precise on some samples and far off on
-              others; ``"l2"`` ranks the actors as the evaluation's L2 does.
-
-        collision_protocol: ``"raster"`` or ``"exact"`` (``kind="release"`` only;
-            see :mod:`coirl.metrics.planning`).
-
-    Returns:
-        ``[B]`` scores (0 for samples without any valid step).
-    """
-    if traj.dim() != 3 or traj.shape[-1] != 2:
-        raise ValueError(f"competition_score: traj must be [B, n, 2] displacements, got {tuple(traj.shape)}")
-    if kind not in COMPETITION_SCORES:
-        raise ValueError(f"competition_score: kind must be one of {COMPETITION_SCORES}, got {kind!r}")
-    mask = batch["ego_fut_masks"].to(traj)
-    if kind == "release":
-        return _release_score(traj, batch, mask, collision_protocol)
-    denom = mask.sum(dim=-1).clamp(min=1.0)
-    if kind == "reward":
-        reward = compute_rewards(traj[:, None], batch, cfg or RewardConfig())["reward"][:, 0]
-        return reward.sum(dim=-1) / denom
-    err = position_errors(traj, batch["ego_fut_trajs"].to(traj))
-    return -(err * mask).sum(dim=-1) / denom
-
-
-def _release_score(traj: Tensor, batch: dict, mask: Tensor, collision_protocol: str) -> Tensor:
-    """The release's competition score ``[B]`` (see :func:`competition_score`)."""
-    from coirl.metrics.planning import planning_errors  # deferred: coirl.metrics imports coirl.rewards
-
-    traj = traj.float()
-    imitation = torch.exp(-(traj - batch["ego_fut_trajs"].to(traj)).norm(dim=-1)) * mask.float()  # [B, n]
-    col = planning_errors(traj, batch, collision_protocol)["col"]  # [B, n]: the plan collides, the expert does not
-    collided = (col > 0).any(dim=-1) & batch["fut_valid_flag"].bool().to(traj.device)
-    return imitation.mean(dim=-1) * (~collided).to(traj.dtype)

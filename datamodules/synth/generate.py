@@ -25,17 +25,17 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from coirl.datamodules.synth.cameras import (
-    CLASS_COLOURS, EGO_BOX_OFFSET, LIDAR_ROTATION, LIDAR_TRANSLATION, BevRaster, Renderer, camera_rig)
-from coirl.datamodules.synth.expert import (
-    EGO_LENGTH, EGO_WIDTH, ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert)
-from coirl.datamodules.synth.traffic import (
-    DT, SIZES, Mover, Traj, box_corners, boxes_overlap, drive, simulate)
+from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok, lane_change_path, verify_expert
+from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
+from coirl.datamodules.synth.render_setup import JPEG_QUALITY, frame_boxes, scene_renderer
+from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
+from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
     CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
 from coirl.datamodules.synth.writer import (
     CAMERA_CHANNELS, LIDAR_CHANNEL, LOCATIONS, TABLES, MapBuilder, NuScenesWriter, replace_dir,
     write_map_expansion)
+from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
 
 # Bumped whenever the generator's output changes for the same preset and seed; written to
 # synth_meta.json, and a dataroot holding an older world is re-synthesised by the DataModule.
@@ -48,6 +48,7 @@ ROUTES = ("left", "right", "straight")
 # S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
 ROUTE_CYCLE = ("right", "left", "straight", "right", "left")
 STEPS_PER_KEYFRAME = 5  # 10 Hz simulation, 2 Hz keyframes
+KEYFRAME_US = 500_000  # microseconds between keyframes (2 Hz)
 EVENTS = ("ped_step_out", "cut_in", "hard_brake", "stalled")
 ANNOTATION_RANGE = 60.0  # m around the ego
 
@@ -147,7 +148,7 @@ class _Spawner:
 
     def free(self, x, y, yaw, L, W, margin_l=4.0, margin_w=0.4) -> bool:
         b = box_corners(x, y, yaw, L + margin_l, W + margin_w)
-        return not any(bool(boxes_overlap(b, o)) for o in self.boxes)
+        return not any(bool(quads_overlap(b, o)) for o in self.boxes)
 
     def take(self, x, y, yaw, L, W) -> None:
         self.boxes.append(box_corners(x, y, yaw, L, W))
@@ -406,7 +407,30 @@ def _quat_yaw(yaw: float) -> list[float]:
     return list(Quaternion(axis=[0, 0, 1], angle=float(yaw)).elements)
 
 
-def simulate_scene(plan: ScenePlan, attempt: int = 0):
+@dataclass
+class SceneSimulation:
+    """One simulated scene, no files (:func:`simulate_scene`); 10 Hz, ``N`` steps.
+
+    ``expert``: the expert's box-centre trajectory; ``ego``: the expert as a :class:`Mover` (its
+    ``path`` is the route it drove, lane-change detours included, its ``tags`` what it did);
+    ``movers`` / ``agents``: the other road users' movers and trajectories, in the world's
+    priority order (the ego left out); ``events``: the long-tail events actually placed.
+    """
+
+    world: World
+    expert: Traj
+    ego: Mover
+    movers: list[Mover]
+    agents: list[Traj]
+    events: list[str]
+
+
+def keyframe_timestamp(plan: ScenePlan, keyframe: int) -> int:
+    """The timestamp (us) the generator gives keyframe ``keyframe`` of ``plan``'s scene."""
+    return plan.timestamp0 + keyframe * KEYFRAME_US
+
+
+def simulate_scene(plan: ScenePlan, attempt: int = 0) -> SceneSimulation:
     """World, movers and trajectories of one scene (no files).  Raises ExpertError if the
     expert's checks fail."""
     rng = np.random.default_rng([plan.seed, attempt])
@@ -465,15 +489,15 @@ def simulate_scene(plan: ScenePlan, attempt: int = 0):
         problems.append("ego exceeds acceleration / yaw-rate bounds")
     if problems:
         raise ExpertError(f"{plan.name} (attempt {attempt}): " + "; ".join(problems))
-    return world, ego_tr, agent_movers, agents, placed, ego
+    return SceneSimulation(world, ego_tr, ego, agent_movers, agents, placed)
 
 
-def visibility_fractions(t: int, lidar_xy, agents: list[Traj], idx: list[int]) -> np.ndarray:
+def visibility_fractions(t: int, lidar, agents: list[Traj], idx: list[int]) -> np.ndarray:
     """Per agent in ``idx``: fraction of 3 rays from the lidar (to its centre and two side points)
     not blocked by a nearer agent taller than 1 m (angular-interval test).  Returns [len(idx)]."""
     if not idx:
         return np.zeros(0)
-    lx, ly = lidar_xy
+    lx, ly = lidar
     X = np.array([agents[i].x[t] for i in idx]) - lx
     Y = np.array([agents[i].y[t] for i in idx]) - ly
     size = np.array([agents[i].size for i in idx])
@@ -500,37 +524,31 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     errors = []
     for attempt in range(max_attempts):
         try:
-            world, ego_tr, movers, agents, placed, ego = simulate_scene(plan, attempt)
+            sim = simulate_scene(plan, attempt)
             break
         except ExpertError as e:
             errors.append(str(e))
     else:
         raise ExpertError(f"{plan.name}: expert checks failed {max_attempts} times: " + " | ".join(errors))
-    rng = np.random.default_rng([plan.seed, 99])
-    rig = camera_rig(plan.image_size)
-    st = world.style
-    raster = BevRaster(world, rng)
-    renderer = Renderer(rig, st.sky_top, st.sky_horizon, st.sky_horizon)
+    world, ego_tr, ego, movers, agents, placed = sim.world, sim.expert, sim.ego, sim.movers, sim.agents, sim.events
+    sr = scene_renderer(world, plan.seed, plan.image_size, [m.category for m in movers])
     root = FsPath(root)
     frames = []
-    tint = {i: float(rng.uniform(0.8, 1.15)) for i in range(len(agents))}
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
-        ts = plan.timestamp0 + kf * 500_000
-        cx, cy, yaw = float(ego_tr.x[t]), float(ego_tr.y[t]), float(ego_tr.yaw[t])
-        ox, oy = cx - EGO_BOX_OFFSET * math.cos(yaw), cy - EGO_BOX_OFFSET * math.sin(yaw)
-        lidar_xy = (ox + LIDAR_TRANSLATION[0] * math.cos(yaw), oy + LIDAR_TRANSLATION[0] * math.sin(yaw))
-        anns, boxes = [], []
+        ts = keyframe_timestamp(plan, kf)
+        yaw = float(ego_tr.yaw[t])
+        ox, oy = rear_from_centre(float(ego_tr.x[t]), float(ego_tr.y[t]), yaw)
+        lidar = lidar_xy(ox, oy, yaw)
+        anns = []
         present = [i for i, a in enumerate(agents) if a.present[t]]
-        fracs = dict(zip(present, visibility_fractions(t, lidar_xy, agents, present)))
+        boxes = frame_boxes(((i, agents[i].x[t], agents[i].y[t], agents[i].yaw[t], agents[i].size) for i in present),
+                            sr.colours, lidar)
+        fracs = dict(zip(present, visibility_fractions(t, lidar, agents, present)))
         for i in present:
             m, a = movers[i], agents[i]
             ax, ay = float(a.x[t]), float(a.y[t])
-            d = math.hypot(ax - lidar_xy[0], ay - lidar_xy[1])
-            if d < 130:
-                col = tuple(int(min(255, c * tint[i])) for c in CLASS_COLOURS[m.category])
-                boxes.append({"x": ax, "y": ay, "yaw": float(a.yaw[t]), "length": a.size[0], "width": a.size[1],
-                              "height": a.size[2], "colour": col})
+            d = math.hypot(ax - lidar[0], ay - lidar[1])
             if d > ANNOTATION_RANGE:
                 continue
             f = float(fracs[i])
@@ -551,25 +569,21 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
             anns.append({"agent": i, "category": m.category, "translation": [ax, ay, H / 2],
                          "size": [Wd, L, H], "rotation": _quat_yaw(float(a.yaw[t])), "visibility": vis,
                          "num_lidar_pts": n_lidar, "num_radar_pts": n_radar, "attribute": attr})
-        imgs = renderer.render(raster, (ox, oy), yaw, boxes)
+        imgs = sr.renderer.render(sr.raster, (ox, oy), yaw, boxes)
         files = {}
         for ch in CAMERA_CHANNELS:
             fn = f"samples/{ch}/{plan.name}__{ch}__{ts}.jpg"
             p = root / fn
             p.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, 90]):
+            if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
                 raise OSError(f"cv2.imwrite failed for {p}")
             files[ch] = fn
         fn = f"samples/{LIDAR_CHANNEL}/{plan.name}__{LIDAR_CHANNEL}__{ts}.pcd.bin"
         p = root / fn
         p.parent.mkdir(parents=True, exist_ok=True)
-        c, s = math.cos(yaw), math.sin(yaw)
-        pts = []
-        for an in anns:
-            if an["num_lidar_pts"] > 0:
-                dx, dy = an["translation"][0] - lidar_xy[0], an["translation"][1] - lidar_xy[1]
-                fwd, left = c * dx + s * dy, -s * dx + c * dy
-                pts.append([-left, fwd, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0])
+        seen = [an for an in anns if an["num_lidar_pts"] > 0]  # one placeholder point per annotation with points
+        xy = global_to_lidar([an["translation"][:2] for an in seen], (ox, oy, yaw))
+        pts = [[x, y, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0] for (x, y), an in zip(xy, seen)]
         np.asarray(pts, np.float32).reshape(-1, 5).tofile(p)
         files[LIDAR_CHANNEL] = fn
         frames.append({"timestamp": ts, "ego_translation": [ox, oy, 0.0], "ego_rotation": _quat_yaw(yaw),
@@ -590,7 +604,8 @@ def _worker(args):
 
 
 def keyframe_commands(frames: list[dict]) -> list[int]:
-    """VAD command per keyframe (REFERENCE s.3) from the written ego poses (0 right, 1 left, 2 straight)."""
+    """VAD's command per keyframe (the VAD / ST-P3 evaluation protocol) from the written ego poses, as a reader
+    (``prepare``) derives it: 0 right, 1 left, 2 straight."""
     from coirl.datamodules.schema import N_FUTURE, command_from_future
 
     lid = []
@@ -750,5 +765,5 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
             "redraws": int(sum(r["attempts"] - 1 for r in results))}
 
 
-__all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "plan_scenes", "simulate_scene", "generate_scene", "keyframe_commands",
-           "synthesize"]
+__all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "SceneSimulation", "plan_scenes", "simulate_scene",
+           "keyframe_timestamp", "generate_scene", "keyframe_commands", "synthesize"]

@@ -20,10 +20,10 @@ import numpy as np
 
 from coirl.datamodules.synth.world import Path, _wrap
 
-DT = 0.1  # s, simulation step (keyframes every 5 steps = 2 Hz)
+DT = 0.1  # s, simulation step (keyframes every 5 steps = 2 Hz); also the closed loop's control step
 A_LAT = 2.5  # m/s^2, lateral acceleration in curves
 OMEGA_MAX = 0.7  # rad/s, yaw-rate bound of vehicles
-B_MAX = 7.0  # m/s^2, hardest braking
+B_MAX = 7.0  # m/s^2, hardest braking of every driver (the closed loop's ego included)
 
 SIZES: dict[str, tuple[float, float, float]] = {  # category -> (length, width, height)
     "vehicle.car": (4.6, 1.9, 1.65),
@@ -64,8 +64,10 @@ class Mover:
 
 
 @dataclass
-class Traj:
-    """Simulated states, all [N]: centre x, y, yaw, speed v, arc length s, presence."""
+class States:
+    """Simulated states of road users at :data:`DT`: box centre x, y, yaw, speed v, arc length s
+    on the path, presence; ``[N]`` each for one road user (:class:`Traj`), ``[A, N]`` for ``A``
+    road users at once."""
 
     x: np.ndarray
     y: np.ndarray
@@ -73,6 +75,12 @@ class Traj:
     v: np.ndarray
     s: np.ndarray
     present: np.ndarray
+
+
+@dataclass
+class Traj(States):
+    """One road user's simulated states (``[N]`` each), its size and how far ahead others see it."""
+
     size: tuple[float, float, float]
     horizon_steps: int
 
@@ -240,31 +248,3 @@ def simulate(movers: list[Mover], n: int) -> list[Traj]:
         else:
             trajs.append(drive(m, trajs, n))
     return trajs
-
-
-# ----------------------------------------------------------------------------- box geometry
-
-
-def box_corners(x, y, yaw, length, width) -> np.ndarray:
-    """Corners [..., 4, 2] of oriented boxes (counter-clockwise, length along ``yaw``)."""
-    x, y, yaw, hl, hw = np.broadcast_arrays(*(np.asarray(a, float) for a in (x, y, yaw)),
-                                            np.asarray(length, float) / 2, np.asarray(width, float) / 2)
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    u = hl[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
-    v = hw[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
-    return np.stack([x[..., None] + c * u - s * v, y[..., None] + s * u + c * v], axis=-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Separating-axis test for convex quads ``a``, ``b`` [..., 4, 2] -> bool [...]."""
-    sep = np.zeros(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), bool)
-    for poly in (a, b):
-        e = np.roll(poly, -1, axis=-2) - poly
-        axes = np.stack([-e[..., 1], e[..., 0]], axis=-1)
-        axes = axes / np.maximum(np.linalg.norm(axes, axis=-1, keepdims=True), 1e-9)
-        for k in range(4):
-            ax = axes[..., k:k + 1, :]
-            pa = (a * ax).sum(-1)
-            pb = (b * ax).sum(-1)
-            sep |= (pa.max(-1) + margin < pb.min(-1)) | (pb.max(-1) + margin < pa.min(-1))
-    return ~sep
