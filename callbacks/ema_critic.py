@@ -1,5 +1,5 @@
 """Reference critic as an exponential moving average of the learning critic
-(the "two-critic trick", paper s.3.3; REFERENCE s.2: ref = 0.9 ref + 0.1 critic)."""
+(the "two-critic trick", paper s.3.3; the release: ref = 0.9 ref + 0.1 critic)."""
 
 from __future__ import annotations
 

@@ -8,14 +8,13 @@ gathered; rank 0 prints and writes.
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
 
-from coirl.atomic import atomic_write_text
+from coirl.atomic import atomic_write_json
 from coirl.datamodules.longtail import FORMAT as PREDICTIONS_FORMAT
 
 COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "Col_1s", "Col_2s", "Col_3s", "Col_avg", "L2xCol")
@@ -52,19 +51,6 @@ def format_table(table: dict[str, dict[str, float]], deploy: str | None = None) 
     return "\n".join(lines)
 
 
-def jsonable(v: Any) -> Any:
-    """``v`` with every value JSON can hold kept, numpy/torch numbers as floats, others as ``str``."""
-    if isinstance(v, (str, int, float, bool)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): jsonable(x) for k, x in v.items()}
-    if hasattr(v, "tolist"):
-        return jsonable(v.tolist())
-    return str(v)
-
-
 def write_test_json(path: str, table: dict, records: dict, model: str, hparams: dict | None = None) -> None:
     """Summary table + per-actor per-sample predictions (longtail format), written atomically."""
     doc = {
@@ -72,9 +58,9 @@ def write_test_json(path: str, table: dict, records: dict, model: str, hparams: 
         "model": model,
         "summary": table,
         "actors": records,
-        "hparams": jsonable(hparams or {}),
+        "hparams": hparams or {},
     }
-    atomic_write_text(path, json.dumps(doc))
+    atomic_write_json(path, doc)
 
 
 class TestReport(pl.Callback):

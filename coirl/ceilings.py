@@ -3,7 +3,7 @@ planner could know (the command, the ego's own motion) forecast the expert's fut
 
 A learned camera planner is judged against these numbers. Each predictor is fitted on the train
 split (the split the planner trains on, held-out scenes excluded) and scored on the validation
-split's ``fut_valid`` samples with the paper's L2 (ST-P3 averaging, REFERENCE s.3):
+split's ``fut_valid`` samples with the paper's L2 (ST-P3 averaging of the VAD / ST-P3 evaluation protocol):
 
 ==============================  ===================================================================
 predictor                       what it knows

@@ -243,7 +243,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
 # ------------------------------------------------------------------------ report
 def render(out: str) -> None:
     """Re-render ``<out>/results.md`` and the plots from ``<out>/results.json`` (no training),
-    taking the notes from the plan file as it is now."""
+    taking the notes and the comparisons (claims, ablations, baselines) from the plan file as it is now."""
     out_dir = Path(out)
     doc = json.loads((out_dir / "results.json").read_text())
     if not doc.get("complete", True):  # an interrupted plan: render what has finished
@@ -256,8 +256,10 @@ def render(out: str) -> None:
         doc.setdefault("run_seconds", doc["seconds"])
         doc.setdefault("longtail", [])
         doc.setdefault("machine", machine() + " (read when rendering)")
-    if Path(doc["plan_file"]).is_file():
-        doc["plan"]["notes"] = load_plan(doc["plan_file"]).get("notes")
+    if Path(doc["plan_file"]).is_file():  # the hand-written parts of the plan as they are now
+        current = load_plan(doc["plan_file"])
+        for key in ("notes", "claims", "ablations", "baselines"):
+            doc["plan"][key] = current.get(key)
     plots = write_plots(doc["results"], out_dir)
     atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
 

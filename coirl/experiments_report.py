@@ -18,18 +18,14 @@ from coirl.callbacks.test_report import COLUMNS
 
 ACTOR_LABEL = {"il": "IL actor", "rl": "RL actor"}
 CONVERGED_PCT = 2.0  # the plan's budget rule: val L2 avg changes by less than 2 % over the last 20 %
-CLAIMS = (  # (the paper's claim, the model row, the LAW row of the same setting)
-    ("CoIRL-AD beats LAW in-city", "CoIRL-AD", "LAW"),
-    ("CoIRL-AD beats LAW cross-city", "CoIRL-AD cross-city", "LAW cross-city"),
-)
-ABLATIONS = (  # (the question, the full row, the ablated row): both actors compared
-    ("the competition", "CoIRL-AD", "CoIRL-AD w/o comp"),
-    ("the world model (dreaming critic)", "CoIRL-AD", "CoIRL-AD w/o wm"),
-    ("our policy gradient against the release's arithmetic", "CoIRL-AD", "CoIRL-AD pg release"),
-    ("the paper's competition against one that acts here", "CoIRL-AD", "CoIRL-AD l2-holdout comp"),
-    ("the RL actor and the competition on top of the same IL actor (inverse causal mask)", "CoIRL-AD", "LAW inv. AR"),
-    ("the inverse causal mask on pure IL", "LAW inv. AR", "LAW"),
-)
+# What a plan compares is the plan's to say (its ``claims``, ``ablations`` and ``baselines`` keys):
+#   claims:    [{claim: "CoIRL-AD beats LAW in-city", model: CoIRL-AD, baseline: LAW}, ...]
+#   ablations: [{question: "the competition", full: CoIRL-AD, ablated: CoIRL-AD w/o comp}, ...]
+#   baselines: {LAW: [rows compared with LAW's IL actor], ...}
+
+
+def _plan(doc_or_plan: dict) -> dict:
+    return doc_or_plan.get("plan", doc_or_plan)
 
 
 def _values(results: list[dict], name: str, actor: str, key: str) -> list[float]:
@@ -148,11 +144,12 @@ def _claim_line(claim: str, rows: list[dict], name_m: str, name_b: str) -> str:
 
 
 def claims(doc: dict) -> list[str]:
-    """One sentence per claim of the paper, with the numbers and a :func:`verdict` per metric."""
+    """One sentence per claim of the plan (``claims``), with the numbers and a :func:`verdict` per metric."""
     results, lines = doc["results"], []
-    for claim, name_m, name_b in CLAIMS:
+    for c in _plan(doc).get("claims") or []:
+        name_m, name_b = c["model"], c["baseline"]
         if _values(results, name_m, "il", "L2_avg") and _values(results, name_b, "il", "L2_avg"):
-            lines.append(_claim_line(claim, results, name_m, name_b))
+            lines.append(_claim_line(c["claim"], results, name_m, name_b))
     lt = doc.get("plan", {}).get("longtail")
     rows = [r for r in doc.get("longtail", []) if r.get("test")]
     if lt and rows:
@@ -165,10 +162,11 @@ def claims(doc: dict) -> list[str]:
     return lines
 
 
-def ablations(results: list[dict]) -> list[str]:
-    """One sentence per ablation of the plan: the full row against the ablated one, per actor."""
-    lines = []
-    for question, full, ablated in ABLATIONS:
+def ablations(doc: dict) -> list[str]:
+    """One sentence per ablation of the plan (``ablations``): the full row against the ablated one, per actor."""
+    results, lines = doc["results"], []
+    for a in _plan(doc).get("ablations") or []:
+        question, full, ablated = a["question"], a["full"], a["ablated"]
         for actor in ("il", "rl"):
             parts = _compare(results, full, ablated, actor, ("better with it", "worse with it"))
             if parts:
@@ -176,16 +174,16 @@ def ablations(results: list[dict]) -> list[str]:
     return lines
 
 
-def findings(results: list[dict]) -> list[str]:
-    """Plain comparisons of seed means: each run's actors against LAW's IL actor (same setting)."""
+def findings(doc: dict) -> list[str]:
+    """Plain comparisons of seed means: each run's actors against its baseline's IL actor (the
+    plan's ``baselines``: baseline row -> the rows of its setting)."""
+    results = doc["results"]
     def mean(name: str, actor: str, key: str) -> float | None:
         vals = _values(results, name, actor, key)
         return statistics.mean(vals) if vals else None
 
-    names = list(dict.fromkeys(r["name"] for r in results))
     out = []
-    for base, others in (("LAW", [n for n in names if "cross" not in n.lower()]),
-                         ("LAW cross-city", [n for n in names if "cross" in n.lower()])):
+    for base, others in (_plan(doc).get("baselines") or {}).items():
         for name in others:
             if name == base or mean(base, "il", "L2_avg") is None:
                 continue
@@ -197,7 +195,7 @@ def findings(results: list[dict]) -> list[str]:
                 out.append(f"- {name} {ACTOR_LABEL[actor]} vs {base}: L2 avg {l2:.3f} vs {bl2:.3f} m "
                            f"({'better' if l2 < bl2 else 'worse'}), Col avg {col:.3f} vs {bcol:.3f} % "
                            f"({'better' if col < bcol else 'worse' if col > bcol else 'equal'})")
-    return out or ["- (no LAW baseline in this plan)"]
+    return out or ["- (no baseline in this plan)"]
 
 
 def _save(fig, out_dir: Path, name: str) -> str:
@@ -301,7 +299,7 @@ def render_markdown(doc: dict, plots: list[str]) -> str:
         if "note" in r:
             lines.append(f"- {r['name']}: {r['note']}")
     lines += ["## The paper's claims", "", *claims(doc), ""]
-    abl = ablations(results)
+    abl = ablations(doc)
     if abl:
         lines += ["## Ablations", "", "The same verdict rule; \"better with it\" means the full row's seed mean is "
                   "lower than the ablated row's by more than the larger seed std.", "", *abl, ""]
@@ -317,7 +315,7 @@ def render_markdown(doc: dict, plots: list[str]) -> str:
     if comp:
         lines += ["## Competition", "", "Each comparison: keep (gap below min_gap), merge (soft, between the "
                   "thresholds) or replace (above max_gap); the winner is the actor with the higher score.", "", *comp, ""]
-    lines += ["## Each row against LAW", "", *findings(results), ""]
+    lines += ["## Each row against its baseline", "", *findings(doc), ""]
     if doc.get("longtail"):
         lines += ["## Long-tail subsets", "", *paper_table([r for r in doc["longtail"] if r["test"]]), ""]
         for r in doc["longtail"]:

@@ -1,4 +1,4 @@
-"""Per-iteration learning-rate schedule of LAW / CoIRL-AD (REFERENCE section 1).
+"""Per-iteration learning-rate schedule of LAW / CoIRL-AD (the releases' warm-up + cosine).
 
 Linear warm-up from ``warmup_ratio`` to 1 over ``warmup_steps`` iterations, then
 cosine annealing down to ``min_lr_ratio`` at ``total_steps``.

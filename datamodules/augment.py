@@ -1,4 +1,4 @@
-"""Train-time image augmentation of the LAW / CoIRL-AD release (REFERENCE s.1): photometric
+"""Train-time image augmentation of the LAW / CoIRL-AD release: photometric
 distortion and GridMask, as tensor ops drawn from torch's RNG.
 
 Photometric distortion (the release's ``PhotoMetricDistortionMultiViewImage``, a pipeline

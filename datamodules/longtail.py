@@ -1,4 +1,4 @@
-"""Prediction files and the paper's long-tail subsets (appendix; REFERENCE section 3).
+"""Prediction files and the paper's long-tail subsets (paper appendix, generalisation and long-tail).
 
 Prediction file (JSON, written by the evaluation / predict step)::
 

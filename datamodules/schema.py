@@ -6,7 +6,7 @@ Every batch produced by :class:`coirl.datamodules.NuScenesDataModule` is a
 ``A`` agents padded per batch, ``P`` past frames of the temporal variant).
 
 Frame: the current keyframe's LIDAR_TOP frame, x right, y forward, metres
-(REFERENCE section 3).  A box is ``(x, y, length, width, yaw)``; ``yaw`` is the
+(the VAD / ST-P3 evaluation protocol).  A box is ``(x, y, length, width, yaw)``; ``yaw`` is the
 angle of the box's length axis from the +x axis, counter-clockwise, radians.
 So a box heading straight ahead has ``yaw = pi / 2``.
 
@@ -70,7 +70,7 @@ BEV_SIZE: int = 200
 BEV_RES: float = 0.5
 BEV_RANGE: float = 50.0
 
-# The 10 nuScenes detection classes, by category name (REFERENCE section 3:
+# The 10 nuScenes detection classes, by category name (the VAD / ST-P3 protocol:
 # select by NAME, never by the row order of category.json).
 DETECTION_CLASS: dict[str, str] = {
     "vehicle.car": "car",

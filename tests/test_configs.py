@@ -11,8 +11,10 @@ import torch
 import yaml
 
 from coirl.cli import run as main
-from tests.conftest import REPO, cli_args
+from coirl.config import config_bases
+from tests.conftest import REPO, TINY_YAML, cli_args, composed_config
 from tests.step_fingerprint import compare, fingerprint, load_reference
+
 
 def _is_plan(path: Path) -> bool:
     """Experiment plans (coirl experiments) are not trainer configs."""
@@ -24,8 +26,112 @@ CONFIGS = sorted(
 )
 
 
+PLANS = sorted(str(p.relative_to(REPO)) for p in (REPO / "configs").rglob("*.yaml") if _is_plan(p))
+GROUPS = ("causal_mask", "ema_critic", "competition", "diagnostics")
+
+
+def _leaves(d: dict, prefix: tuple = ()) -> dict[tuple, object]:
+    """Leaf paths of a nested dict (lists are leaves)."""
+    out: dict[tuple, object] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_leaves(v, (*prefix, k)))
+        else:
+            out[(*prefix, k)] = v
+    return out
+
+
+def _own(config: str) -> dict:
+    return yaml.safe_load((REPO / config).read_text()) or {}
+
+
 def test_every_config_is_listed():
-    assert "configs/coirl.yaml" in CONFIGS and "configs/demo.yaml" in CONFIGS and len(CONFIGS) > 25
+    """Every YAML under configs/ is a piece (read only as a base), a plan, or a config of the
+    one-step test; every config a plan names is one of them."""
+    every = {str(p.relative_to(REPO)) for p in (REPO / "configs").rglob("*.yaml")}
+    pieces = {c for c in every if c.startswith("configs/pieces/")}
+    assert every == pieces | set(PLANS) | set(CONFIGS) and not set(CONFIGS) & (pieces | set(PLANS))
+    for plan in PLANS:
+        doc = _own(plan)
+        named = [r["config"] for r in doc["runs"]] + list(doc.get("common", []))
+        assert set(named) <= set(CONFIGS), plan
+        rows = {r["name"] for r in doc["runs"]}
+        compared = [*(c[k] for c in doc.get("claims", []) for k in ("model", "baseline")),
+                    *(a[k] for a in doc.get("ablations", []) for k in ("full", "ablated")),
+                    *(doc.get("baselines") or {}), *(n for v in (doc.get("baselines") or {}).values() for n in v)]
+        assert set(compared) <= rows, plan  # the report compares rows the plan has
+
+
+OVERLAYS = [c for c in CONFIGS if len(config_bases(str(REPO / c))) > 1]
+
+
+@pytest.mark.parametrize("config", OVERLAYS)
+def test_overlay_changes_only_its_own_keys(config):
+    """An overlay's composed config differs from its base's in the keys the overlay sets, and
+    every key it sets has its value there (a group overlay that silently dropped would fail)."""
+    chain = config_bases(str(REPO / config))
+    base = composed_config(*(str(Path(c).relative_to(REPO)) for c in chain[:-1]))
+    mine = composed_config(config)
+    own = {k: v for k, v in _leaves(_own(config)).items()}
+    changed = {k for k in set(_leaves(base)) | set(_leaves(mine)) if _leaves(base).get(k) != _leaves(mine).get(k)}
+    assert all(any(k[: len(o)] == o for o in own) for k in changed), (config, changed - set(own))
+    mine_leaves = _leaves(mine)
+    for key, value in own.items():
+        got = mine_leaves.get(key, _get(mine, key))
+        assert _same(got, value), (config, key, got, value)
+
+
+def _same(got, want) -> bool:
+    """``want`` (a config file's value) holds in ``got`` (the composed one); for a list of
+    class_path/init_args items, each item's init_args are a subset of the composed item's."""
+    if isinstance(want, list) and want and all(isinstance(w, dict) and "class_path" in w for w in want):
+        return isinstance(got, list) and len(got) == len(want) and all(
+            g["class_path"] == w["class_path"] and all(g["init_args"].get(k) == v for k, v in w.get("init_args", {}).items())
+            for g, w in zip(got, want))
+    return got == want
+
+
+def _get(cfg: dict, key: tuple):
+    for k in key:
+        cfg = cfg.get(k) if isinstance(cfg, dict) else None
+    return cfg
+
+
+def _took_effect(cli, config: str, extra: list[str]) -> None:
+    """The instantiated module, data module and callbacks carry the values the config's files set
+    (the last file of its chain that sets a key wins; keys of the tiny overlay and of the
+    command line are the test's own)."""
+    from coirl import callbacks as cb
+
+    final: dict[tuple, object] = {}
+    for path in config_bases(str(REPO / config)):
+        final.update(_leaves(yaml.safe_load(Path(path).read_text()) or {}))
+    skip = set(_leaves(yaml.safe_load(Path(TINY_YAML).read_text()))) | {
+        tuple(a[2:].split(".")) for a in extra if a.startswith("--")} | {("data", "dataroot")}
+    classes = {"ema_critic": cb.EMACritic, "competition": cb.Competition, "diagnostics": cb.CompetitionDiagnostics}
+    checked = 0
+    for key, value in final.items():
+        if key in skip or len(key) != 2:
+            continue
+        if key[0] in ("model", "data"):
+            obj = cli.model if key[0] == "model" else cli.datamodule
+            have = obj.hparams[key[1]] if key[1] in obj.hparams else getattr(obj, key[1])  # evaluation options
+            assert have == _as(value, have), (config, key)
+        elif key[0] == "causal_mask" and key[1] in cli.model.actors:
+            assert cli.model.actors[key[1]].mask == value, (config, key)
+        elif key[0] in classes:
+            found = [c for c in cli.trainer.callbacks if type(c) is classes[key[0]]]
+            assert len(found) == 1 and getattr(found[0], key[1]) == value, (config, key)
+        else:
+            continue
+        checked += 1
+    assert checked > 0 or config.startswith("configs/ablations/longtail")
+
+
+def _as(value, like):
+    """A YAML value as the type the object holds (lists for tuples)."""
+    return list(value) if isinstance(value, (list, tuple)) and isinstance(like, list) else \
+        tuple(value) if isinstance(value, list) and isinstance(like, tuple) else value
 
 
 @pytest.mark.parametrize("config", CONFIGS)
@@ -45,6 +151,7 @@ def test_config_runs_one_step(config, tiny_world, tmp_path, capsys):
     assert cli.trainer.global_step == 1
     assert all(torch.isfinite(p).all() for p in cli.model.parameters())
     assert cli.trainer.callback_metrics, "nothing was logged"
+    _took_effect(cli, config, extra)
     got = fingerprint(cli)
     out = os.environ.get("COIRL_WRITE_REFERENCE")
     if out:  # python3 -m tests.step_fingerprint --write (serial)

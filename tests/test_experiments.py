@@ -22,6 +22,9 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
                       "--competition.min_gap", "-1.0", "--competition.max_gap", "1.0e9"]},
         ],
         "longtail": {"baseline": "LAW", "model": "CoIRL-AD"},
+        "claims": [{"claim": "CoIRL-AD beats LAW in-city", "model": "CoIRL-AD", "baseline": "LAW"}],
+        "ablations": [{"question": "the RL side", "full": "CoIRL-AD", "ablated": "LAW"}],
+        "baselines": {"LAW": ["CoIRL-AD"]},
         "notes": "tiny test plan",
     }
     plan_file = tmp_path / "plan.yaml"
@@ -87,6 +90,10 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
     claim = [ln for ln in lines if ln.startswith("- CoIRL-AD beats LAW in-city")]
     assert claim and f"L2 avg {coirl} vs {law} m" in claim[0]
     assert any(w in claim[0] for w in ("**reproduced**", "**not reproduced**", "**within seed spread**"))
+    for a in doc["plan"].get("ablations") or []:  # the plan's comparisons, not names in the code
+        assert any(ln.startswith(f"- {a['question']} (IL actors, {a['full']} vs {a['ablated']})") for ln in lines)
+    for base, rows in (doc["plan"].get("baselines") or {}).items():
+        assert all(any(ln.startswith(f"- {n} IL actor vs {base}:") for ln in lines) for n in rows)
     for r in doc["longtail"]:
         cells = row(f"{r['name']}: IL actor")
         assert cells[3] == agg([x["test"]["il"]["L2_avg"] for x in doc["longtail"] if x["name"] == r["name"]])

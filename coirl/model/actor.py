@@ -7,7 +7,7 @@ ablation. As in the authors' release the attention output replaces the features 
 With mask ``"none"`` (LAW) there is no attention: it is not built, so that every built parameter
 gets a gradient (plain DDP). :meth:`Actor.set_mask` builds it (fresh init) or drops it; call it
 before the optimisers exist (the ``CausalMask`` callback does so in ``setup``).
-Section 3.3, stochastic head (REFERENCE s.2, the release's ``waypoint_cov_head`` with
+Section 3.3, stochastic head (the release's ``waypoint_cov_head`` with
 ``simple_gaussian``): an MLP ``D -> D -> D -> n_modes`` on each waypoint feature, one sigma per step
 per mode, ``softplus(x).clamp(sigma_min, sigma_max)``; the command picks the mode, like the mean.
 Only an actor that an RL loss reads has it (``stochastic=True``).

@@ -1,4 +1,4 @@
-"""Dreaming critic V(s) (paper section 3.3; REFERENCE section 2).
+"""Dreaming critic V(s) (paper section 3.3; the release's critic sizes).
 
 One learned value query, a 2-layer transformer decoder over the latent tokens, MLP D->D->D->1.
 The caller feeds detached RL tokens (or imagined tokens from the world model).

@@ -1,18 +1,18 @@
 """Perception: shared image encoder, PETR-style 3D position encoder, per-actor latent extractor.
 
-REFERENCE section 1 (LAW): Swin-T last stage (768 ch, stride 32) -> Linear 768->256,
+LAW (the IL baseline): Swin-T last stage (768 ch, stride 32) -> Linear 768->256,
 no FPN; PETR 3D position embedding (64 LID depth bins, range 61.2 m, MLP 192->1024->256);
 learned view queries (6 views x 6 queries) each decoded by its own 1-layer transformer
 decoder attending only to that view's tokens, giving the latent state s [B, N_t=36, D=256].
 Section 2 (CoIRL-AD): the encoder (backbone + projection) is shared between the actors;
 each actor owns a :class:`LatentExtractor`.
 
-Temporal variant (ours, REFERENCE s.2 "not in the release"), early fusion: with
+Temporal variant (ours: the release has no code for the paper's past-frame rows), early fusion: with
 ``in_frames = 1 + P`` the views of frames T, T-1..T-P are stacked on the channel axis
 before the backbone, whose first convolution takes ``3 * in_frames`` channels
 (:func:`inflate_first_conv`), so motion (ego speed) is visible to the first layer.
 
-Pretrained weights (REFERENCE s.1: LAW and CoIRL-AD start Swin-T from ImageNet-1k):
+Pretrained weights (LAW and CoIRL-AD start Swin-T from ImageNet-1k):
 ``weights="imagenet"`` loads torchvision's ImageNet-1k weights of the backbone
 (:data:`IMAGENET_WEIGHTS`), downloaded once into the torch hub cache
 (``$TORCH_HOME/hub/checkpoints``, default ``~/.cache/torch/hub/checkpoints``); when they

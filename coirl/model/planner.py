@@ -47,28 +47,16 @@ class Planner(nn.Module):
     """
 
     def __init__(
-        self,
-        actors: dict[str, str],
-        stochastic: Iterable[str] = (),
-        deploy: str = "il",
-        backbone: str = "swin_t",
-        backbone_weights: str | None = None,
-        small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128),
-        embed_dims: int = 256,
-        num_heads: int = 8,
-        ffn_dims: int = 1024,
-        dropout: float = 0.1,
-        queries_per_view: int = 6,
-        depth_bins: int = 64,
-        depth_range: float = 61.2,
-        num_past_frames: int = 0,
-        temporal_fusion: str = "early",
-        n_steps: int = 6,
-        n_modes: int = 3,
-        sigma_min: float = 0.2,
-        sigma_max: float = 5.0,
-        ego_status: str = "none",
-        motion: str = "none",
+        self, actors: dict[str, str], stochastic: Iterable[str] = (), deploy: str = "il",
+        # the shared encoder (LAW: Swin-T last stage, D = 256)
+        backbone: str = "swin_t", backbone_weights: str | None = None,
+        small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128), embed_dims: int = 256,
+        # each actor's latent extractor, decoders and heads
+        num_heads: int = 8, ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6,
+        depth_bins: int = 64, depth_range: float = 61.2, n_steps: int = 6, n_modes: int = 3,
+        sigma_min: float = 0.2, sigma_max: float = 5.0,
+        # inputs beyond frame T
+        num_past_frames: int = 0, temporal_fusion: str = "early", ego_status: str = "none", motion: str = "none",
     ) -> None:
         super().__init__()
         check_choice("model.temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)

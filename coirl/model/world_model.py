@@ -1,4 +1,4 @@
-"""Latent world model (paper section 3.1, ``s'_hat = LatentWorldModel(s, tau_a)``; REFERENCE section 1).
+"""Latent world model (paper section 3.1, ``s'_hat = LatentWorldModel(s, tau_a)``; LAW's latent world model).
 
 Each of the N_t tokens is concatenated with the flattened trajectory (2n numbers, not detached),
 mapped by an MLP ``D+2n -> D -> D -> D`` and refined by a transformer decoder whose target and

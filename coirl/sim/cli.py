@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coirl.atomic import atomic_write_json, jsonable
 from coirl.config import UserError, config_bases
 from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
 from coirl.sim.metrics import COMFORT, summarise, scene_metrics
@@ -158,7 +159,7 @@ def build_planner(args, data: dict, world) -> tuple[Planner, Inputs | None, str,
     return mean_planner(table), None, "mean trajectory per command", notes
 
 
-def format_table(per_scene: dict[str, dict], summary: dict, title: str) -> str:
+def format_sim_table(per_scene: dict[str, dict], summary: dict, title: str) -> str:
     """Rows: scenes then their mean; columns: :data:`COLUMNS` (``coirl test``'s layout)."""
     head = f"{'scene':<40}" + "".join(f"{c:>9}" for c in COLUMNS)
     lines = [title, head, "-" * len(head)]
@@ -179,24 +180,10 @@ def format_table(per_scene: dict[str, dict], summary: dict, title: str) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return round(float(x), 6)
-    if isinstance(x, (np.integer, int)) and not isinstance(x, bool):
-        return int(x)
-    return x
-
-
 def scene_record(run: SceneRun, metrics: dict) -> dict:
     """The per-scene JSON: metrics, every tick's command and plan, the ego's 10 Hz states."""
     sl = slice(run.t0, run.t_end + 1)
-    return _jsonable({
+    return jsonable({
         "scene": run.scene.name, "split": run.scene.split, "planner": run.planner, "agents": run.agents_mode,
         "location": run.scene.plan.location, "route": run.scene.plan.route, "events": run.scene.events,
         "metrics": metrics,
@@ -204,13 +191,7 @@ def scene_record(run: SceneRun, metrics: dict) -> dict:
         "ego": {"steps": list(range(run.t0, run.t_end + 1)), "fields": ["x", "y", "yaw", "v", "steer", "accel"],
                 "states": np.concatenate([run.ego[sl], run.accel[sl, None]], axis=1)},
         "timing_s": run.timing, "ticks_run": run.ticks,
-    })
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    from coirl.atomic import atomic_write_text
-
-    atomic_write_text(str(path), json.dumps(obj, indent=1))
+    }, digits=6)
 
 
 def write_tensorboard(out: Path, planner: str, summary: dict, per_scene: dict[str, dict]) -> None:
@@ -264,7 +245,7 @@ def sim_main(argv: list[str]) -> dict:
         m = scene_metrics(run)
         c2 = time.perf_counter()
         per_scene[name] = m
-        _write_json(out / f"{name}.json", scene_record(run, m))
+        atomic_write_json(out / f"{name}.json", scene_record(run, m), indent=1)
         if args.gif:
             from coirl.sim.gif import write_gif
 
@@ -281,7 +262,7 @@ def sim_main(argv: list[str]) -> dict:
     summary = summarise(per_scene)
     title = (f"closed loop: planner {desc}, agents {args.agents}, {len(names)} scene(s) of {world.dataroot} "
              f"from keyframe {args.first_keyframe} ({ticks} ticks of 0.5 s)")
-    print(format_table(per_scene, summary, title))
+    print(format_sim_table(per_scene, summary, title))
     per_tick = {k: timing[k] / max(ticks, 1) for k in ("render", "batch", "planner", "tracker", "agents")}
     print("per tick: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in per_tick.items())
           + f"; per scene: setup {timing['setup'] / len(names):.2f} s, metrics {timing['metrics'] / len(names):.2f} s, "
@@ -291,7 +272,7 @@ def sim_main(argv: list[str]) -> dict:
            "per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "collision_events"} for k, v in per_scene.items()},
            "timing_per_tick_s": per_tick, "timing_total_s": total, "ticks": ticks, "comfort_bounds": COMFORT,
            "checkpoint": args.ckpt_path, "notes": notes}
-    _write_json(out / "summary.json", _jsonable(doc))
+    atomic_write_json(out / "summary.json", doc, indent=1, digits=6)
     write_tensorboard(out, planner.name, summary, per_scene)
     print(f"closed-loop results written to {out}/ (summary.json, one JSON{' and GIF' if args.gif else ''} per scene, "
           f"TensorBoard scalars sim/{planner.name}/*)")

@@ -123,17 +123,30 @@ class Inputs:
     calib: Calibration
 
 
+def _replay_expert(scene: SimScene, ego: np.ndarray, accel: np.ndarray, first: int, last: int) -> None:
+    """The ego replays the expert's log over steps ``first..last``: rear-axle states ``ego [N, 5]``
+    and accelerations ``accel [N]`` (0 at step 0), in place."""
+    for j in range(first, last + 1):
+        ego[j] = expert_rear_state(scene, j)
+        accel[j] = (scene.expert.v[j] - scene.expert.v[j - 1]) / DT if j > 0 else 0.0
+
+
+def _history_and_command(scene: SimScene, ego: np.ndarray, k: int, t: int) -> tuple:
+    """The planner's ego history (its last keyframes' lidar positions in the current lidar frame)
+    and driving command at keyframe ``k`` (step ``t``), as :func:`history_and_command` gives them."""
+    pose = ego[t]
+    past = [global_to_lidar(lidar_xy(*ego[j * STEPS_PER_KEYFRAME, :3])[None], tuple(pose[:3]))[0]
+            for j in range(max(k - N_HISTORY, 0), k)]
+    return history_and_command(past, route_target(scene, pose, t))
+
+
 def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", inputs: Inputs | None = None,
               limits: Limits = Limits(), gains: Gains = Gains(), first_keyframe: int = FIRST_KEYFRAME,
               keep_front: bool = False, renderer: SceneRenderer | None = None) -> SceneRun:
-    """Drive ``planner`` through ``scene`` in closed loop (module docstring).
-
-    Args:
-        inputs: needed when ``planner.needs_images``.
-        keep_front: keep the front camera of every tick (for the GIF; rendered for it alone
-            when the planner needs no images).
-        renderer: a prebuilt :func:`scene_renderer` (else built here when needed).
-    """
+    """Drive ``planner`` through ``scene`` in closed loop (module docstring). ``inputs``: needed
+    when ``planner.needs_images``; ``keep_front``: keep the front camera of every tick (for the GIF;
+    rendered for it alone when the planner needs no images); ``renderer``: a prebuilt
+    :func:`scene_renderer` (else built here when needed)."""
     if agents_mode not in AGENT_MODES:
         raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
     if planner.needs_images and inputs is None:
@@ -141,11 +154,8 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
     K, N = scene.keyframes, scene.n_steps
     k0 = min(max(int(first_keyframe), 0), K - 2)
     t0, t_end = k0 * STEPS_PER_KEYFRAME, (K - 1) * STEPS_PER_KEYFRAME
-    ego = np.full((N, 5), np.nan)
-    accel = np.zeros(N)
-    for t in range(t0 + 1):
-        ego[t] = expert_rear_state(scene, t)
-        accel[t] = (scene.expert.v[t] - scene.expert.v[t - 1]) / DT if t > 0 else 0.0
+    ego, accel = np.full((N, 5), np.nan), np.zeros(N)
+    _replay_expert(scene, ego, accel, 0, t0)
     cats = [m.category for m in scene.movers]
     tracks = log_tracks(scene.agents, cats, N)
     log = log_tracks(scene.agents, cats, N) if agents_mode == "reactive" else tracks
@@ -176,9 +186,7 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         t = k * STEPS_PER_KEYFRAME
         pose = ego[t]
         c0 = time.perf_counter()
-        past = [global_to_lidar(lidar_xy(*ego[j * STEPS_PER_KEYFRAME, :3])[None], tuple(pose[:3]))[0]
-                for j in range(max(k - N_HISTORY, 0), k)]
-        ego_his, cmd = history_and_command(past, route_target(scene, pose, t))
+        ego_his, cmd = _history_and_command(scene, ego, k, t)
         batch = {"ego_his_trajs": ego_his[None],
                  "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(cmd), 3).float()[None]}
         timing["batch"] += time.perf_counter() - c0
@@ -198,13 +206,9 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         run.plans.append((t, cmd, pts))
         steps = min(STEPS_PER_KEYFRAME, t_end - t)
         if planner.replay:
-            for j in range(t + 1, t + steps + 1):
-                ego[j] = expert_rear_state(scene, j)
-                accel[j] = (scene.expert.v[j] - scene.expert.v[j - 1]) / DT
+            _replay_expert(scene, ego, accel, t + 1, t + steps)
         else:
-            states, acc = track(pose, pts, steps, limits, gains)
-            ego[t + 1:t + steps + 1] = states
-            accel[t + 1:t + steps + 1] = acc
+            ego[t + 1:t + steps + 1], accel[t + 1:t + steps + 1] = track(pose, pts, steps, limits, gains)
         c3 = time.perf_counter()
         if agents_mode == "reactive":
             cx, cy = centre_from_rear(*pose[:3])

@@ -21,6 +21,20 @@ runs:
   - {name: LAW cross-city, config: configs/ablations/cross_city_law.yaml}
   - {name: CoIRL-AD cross-city, config: configs/ablations/cross_city_coirl.yaml}
 longtail: {baseline: LAW, model: CoIRL-AD}
+claims:  # the paper's claims: deployed (IL) actors of the model row against the baseline row
+  - {claim: CoIRL-AD beats LAW in-city, model: CoIRL-AD, baseline: LAW}
+  - {claim: CoIRL-AD beats LAW cross-city, model: CoIRL-AD cross-city, baseline: LAW cross-city}
+ablations:  # the full row against the ablated one, both actors
+  - {question: the competition, full: CoIRL-AD, ablated: CoIRL-AD w/o comp}
+  - {question: the world model (dreaming critic), full: CoIRL-AD, ablated: CoIRL-AD w/o wm}
+  - {question: our policy gradient against the release's arithmetic, full: CoIRL-AD, ablated: CoIRL-AD pg release}
+  - {question: the paper's competition against one that acts here, full: CoIRL-AD, ablated: CoIRL-AD l2-holdout comp}
+  - {question: the RL actor and the competition on top of the same IL actor (inverse causal mask), full: CoIRL-AD,
+     ablated: LAW inv. AR}
+  - {question: the inverse causal mask on pure IL, full: LAW inv. AR, ablated: LAW}
+baselines:  # each row's actors against the baseline's IL actor of the same setting
+  LAW: [LAW inv. AR, CoIRL-AD, CoIRL-AD l2-holdout comp, CoIRL-AD w/o comp, CoIRL-AD w/o wm, CoIRL-AD pg release]
+  LAW cross-city: [CoIRL-AD cross-city]
 notes: |
   Budget and world. The demo world (56 scenes: 39 trained on after 3 held out, 14 validation
   scenes, 308 samples) and the demo's model (small CNN, D = 64, frames T-1 and T compared by the

@@ -483,7 +483,7 @@ def _lane_arclines(arm: Arm, offset: float, inward: bool, world: World) -> list[
 
 
 def add_world_to_map(mb: MapBuilder, world: World) -> None:
-    """Append this world's records to a location's :class:`MapBuilder` (all layers REFERENCE s.4)."""
+    """Append this world's records to a location's :class:`MapBuilder` (every layer the map expansion defines)."""
     da_polys = [_add_poly(mb, p) for p in _polys(world.drivable)]
     da = mb.add_record("drivable_area", polygon_tokens=da_polys)
     mb.add_record("road_segment", polygon_token=_add_poly(mb, _polys(world.plaza)[0]),

@@ -1,6 +1,6 @@
 """Write a dataset in the genuine nuScenes v1.0 on-disk format (devkit 1.2.0).
 
-:class:`NuScenesWriter` collects records of the 13 tables (REFERENCE section 4)
+:class:`NuScenesWriter` collects records of the 13 tables of nuscenes-devkit 1.2.0
 in memory, links ``prev``/``next`` chains and derived counters, and writes
 ``<dataroot>/<version>/*.json`` atomically.  :func:`write_map_expansion` writes
 ``<dataroot>/maps/expansion/<location>.json`` with every layer key present;
@@ -106,7 +106,7 @@ VISIBILITY: tuple[tuple[str, str, str], ...] = (
 CAMERA_CHANNELS: tuple[str, ...] = CAMERAS
 LIDAR_CHANNEL = "LIDAR_TOP"
 
-# Map-expansion layers: list layers and dict layers (REFERENCE section 4).
+# Map-expansion layers: list layers and dict layers (the map expansion's layer keys).
 MAP_LIST_LAYERS: tuple[str, ...] = (
     "node",
     "polygon",
