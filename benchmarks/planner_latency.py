@@ -22,7 +22,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.step_time import demo_config  # noqa: E402
-from coirl.export import DeployedPlanner, example_inputs, export_planner, load_checkpoint, load_exported  # noqa: E402
+from coirl.export import (DeployedPlanner, example_inputs, export_planner, load_checkpoint, load_exported,  # noqa: E402
+                          view_size)
 from coirl.module import CoIRLModule  # noqa: E402
 
 
@@ -33,23 +34,24 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=20)
     args = ap.parse_args()
     if args.ckpt_path:
-        m, size = load_checkpoint(args.ckpt_path)
+        m, data = load_checkpoint(args.ckpt_path)
+        size = view_size(data)
         what = args.ckpt_path
     else:
         model_kw, data = demo_config()
         torch.manual_seed(0)
         m = CoIRLModule(**model_kw)
-        size = (data["image_size"][0], data["image_size"][1] - data.get("crop_top", 0))  # the backbone's views
+        size = view_size(data)  # the backbone's views
         what = "configs/demo.yaml model, random weights"
     m.eval()
-    planner = DeployedPlanner(m)
+    planner = DeployedPlanner(m.planner)
     inputs = example_inputs(planner, size, args.batch)
     runners = {"eager": planner}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        runners["exported"] = load_exported(export_planner(m, size, Path(tmp) / "planner.pt2"))
+        runners["exported"] = load_exported(export_planner(planner, size, Path(tmp) / "planner.pt2"))
         t_export = time.perf_counter() - t0
-        onnx_note = onnx_runner(m, size, Path(tmp) / "planner.onnx", planner.inputs, runners)
+        onnx_note = onnx_runner(planner, size, Path(tmp) / "planner.onnx", planner.inputs, runners)
     with torch.no_grad():
         outs = {name: torch.as_tensor(f(*inputs)) for name, f in runners.items()}
         for _ in range(2):  # warm-up
@@ -72,14 +74,14 @@ def main() -> None:
     print(f"exported_over_eager_latency: {per['exported'] / per['eager']:.3f}")
 
 
-def onnx_runner(m, size, path: Path, names: list[str], runners: dict) -> str:
+def onnx_runner(planner, size, path: Path, names: list[str], runners: dict) -> str:
     """Add ``onnxruntime`` to ``runners`` (the ``onnx`` extra); returns why not when it cannot."""
     try:
         import onnxruntime as ort
     except ImportError:
         return "not installed (optional: pip install -e '.[onnx]'), not measured"
     try:
-        export_planner(m, size, path, fmt="onnx")
+        export_planner(planner, size, path, fmt="onnx")
     except ValueError as err:
         return f"not measured: {err}"
     opts = ort.SessionOptions()

@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Iterator
 
 import torch
-import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from coirl.module import CoIRLModule  # noqa: E402
@@ -62,7 +61,7 @@ def sync() -> None:
 
 
 def one_step(m: CoIRLModule, opts: list[torch.optim.Optimizer], batch: dict) -> None:
-    parts, _, _ = m.compute_losses(batch, step=0)
+    parts, _, _ = m.losses(batch, step=0)
     for o in opts:
         o.zero_grad(set_to_none=True)
     sum(parts.values()).backward()
@@ -85,8 +84,8 @@ def profile_coirl(m: CoIRLModule, batch: dict) -> dict[str, float]:
 
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    feats, hw = m.encoder(batch["img"])
-    m.encoder(batch["img_prev"])
+    feats, hw = m.planner.encoder(batch["img"])
+    m.planner.encoder(batch["img_prev"])
     t["backbone (2 frames)"] = time.perf_counter() - t0
     h_w = tuple(batch["img"].shape[-2:])
     t0 = time.perf_counter()
@@ -119,24 +118,12 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 
 
-def _merge(base: dict, over: dict) -> dict:
-    """``over`` on top of ``base``, nested dicts merged key by key (as the config chain reads)."""
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def demo_config(path: Path = DEMO_CONFIG) -> tuple[dict, dict]:
-    """(model kwargs, data section) of ``path`` read over its ``# base:`` chain."""
-    from coirl.config import config_bases
+    """(model kwargs, data section) of the config ``path`` as ``coirl fit`` composes it."""
+    from coirl.lightning_cli import compose
 
-    model: dict = {}
-    data: dict = {}
-    for f in config_bases(str(path)):
-        doc = yaml.safe_load(Path(f).read_text()) or {}
-        model = _merge(model, doc.get("model") or {})
-        data = _merge(data, doc.get("data") or {})
+    cfg = compose(["--config", str(path)])
+    model, data = cfg["model"], cfg["data"]
     model["backbone_weights"] = None  # speed only: random weights, offline
     return model, data
 
@@ -227,7 +214,7 @@ def model_parts(m: CoIRLModule) -> dict[str, list[torch.nn.Module]]:
     """The profile's parts: backbone (encoder), latent decoders, world model, critics."""
     actors = [*m.actors.values(), *([m.behaviour_actor] if getattr(m, "behaviour_actor", None) is not None else [])]
     critics = [c for c in (m.critic, m.reference_critic) if c is not None]
-    return {"backbone": [m.encoder], "latent decoders": [a.latent for a in actors], "world model": [m.world_model],
+    return {"backbone": [m.planner.encoder], "latent decoders": [a.latent for a in actors], "world model": [m.world_model],
             "critics": critics}
 
 
@@ -250,9 +237,9 @@ class DemoRun:
         torch.manual_seed(0)
         self.s = setting
         self.m = CoIRLModule(**{**model_kw, **dict(setting.model)}).to(DEVICE)
-        if setting.motion is not None and self.m.motion is not None:
+        if setting.motion is not None and self.m.planner.motion is not None:
             from coirl.model.motion import GroundMotion
-            self.m.motion = GroundMotion(**dict(setting.motion)).to(DEVICE)
+            self.m.planner.motion = GroundMotion(**dict(setting.motion)).to(DEVICE)
         self.opts, _ = self.m.configure_optimizers()
         if setting.foreach is not None:
             for o in self.opts:
@@ -262,9 +249,9 @@ class DemoRun:
         self.batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v
                       for k, v in make_batch(B=setting.batch, A=16, H=h, W=w, past=past).items()}
         if setting.channels_last:
-            self.m.encoder.to(memory_format=torch.channels_last)
+            self.m.planner.encoder.to(memory_format=torch.channels_last)
         if setting.compile:
-            self.m.encoder = torch.compile(self.m.encoder)
+            self.m.planner.encoder = torch.compile(self.m.planner.encoder)
         self.clip = self.m.hparams.grad_clip
 
     def step(self, clock=time.perf_counter) -> dict[str, float]:
@@ -273,7 +260,7 @@ class DemoRun:
         with threads(self.s.threads):
             c0 = time.process_time()
             t0 = clock()
-            parts, _, _ = self.m.compute_losses(self.batch, step=10**6)  # every loss on
+            parts, _, _ = self.m.losses(self.batch, step=10**6)  # every loss on
             total = sum(parts.values())
             sync()
             t1 = clock()
@@ -286,8 +273,8 @@ class DemoRun:
                 torch.nn.utils.clip_grad_norm_(self.m.parameters(), self.clip)
             for o in self.opts:
                 o.step()
-            if getattr(self.m, "behaviour_actor", None) is not None and self.m.rl_name is not None:
-                self.m.behaviour_actor.load_state_dict(self.m.actors[self.m.rl_name].state_dict())
+            if self.m.behaviour_actor is not None:
+                self.m.behaviour_actor.load_state_dict(self.m.actors[self.m.strategy.rl].state_dict())
             sync()
             t3 = clock()
             cpu = time.process_time() - c0

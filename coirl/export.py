@@ -25,9 +25,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import torch
-from lightning.fabric.utilities.data import AttributeDict
 from torch import Tensor, nn
 
 from coirl.datamodules.schema import CAMERAS
@@ -108,9 +106,9 @@ def load_exported(path: str | Path) -> torch.nn.Module:
     return torch.export.load(str(path)).module()
 
 
-def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
-    """The module of a ``coirl fit`` checkpoint (no weight download) and the size (W, H) of the views
-    it was trained on: ``data.image_size`` less ``data.crop_top`` rows."""
+def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, dict]:
+    """The module of a ``coirl fit`` checkpoint (no weight download) and the data settings it was
+    trained with (``datamodule_hyper_parameters``; :func:`view_size` gives its views' size)."""
     ckpt = Path(path)
     if not ckpt.is_file():
         raise FileNotFoundError(f"--ckpt_path {ckpt}: no such checkpoint")
@@ -119,7 +117,12 @@ def load_checkpoint(path: str | Path) -> tuple[CoIRLModule, tuple[int, int]]:
     if "image_size" not in data:
         raise UserError(f"--ckpt_path {ckpt}: no data.image_size in the checkpoint (not written by coirl fit)")
     module = CoIRLModule.load_from_checkpoint(str(ckpt), map_location="cpu", backbone_weights=None)
-    return module, (int(data["image_size"][0]), int(data["image_size"][1]) - int(data.get("crop_top", 0)))
+    return module, data
+
+
+def view_size(data: dict) -> tuple[int, int]:
+    """(W, H) of the views a run's planner reads: ``data.image_size`` less ``data.crop_top`` rows."""
+    return int(data["image_size"][0]), int(data["image_size"][1]) - int(data.get("crop_top", 0))
 
 
 def export_main(argv: list[str]) -> None:
@@ -128,7 +131,7 @@ def export_main(argv: list[str]) -> None:
     ap.add_argument("--format", default="exported_program", choices=FORMATS)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    module, image_size = load_checkpoint(args.ckpt_path)
+    module, data = load_checkpoint(args.ckpt_path)
     planner = DeployedPlanner(module.planner)
-    path = export_planner(planner, image_size, args.out, args.format)
+    path = export_planner(planner, view_size(data), args.out, args.format)
     print(f"deployed planner ({planner.deploy_actor} actor, inputs {', '.join(planner.inputs)}) written to {path}")

@@ -108,6 +108,27 @@ def lightning_main(argv: list[str]) -> CoIRLCLI:
                     save_config_kwargs={"overwrite": True}, auto_configure_optimizers=False)
 
 
+def compose(argv: list[str]) -> dict:
+    """The config ``coirl fit ARGV`` composes (``--print_config``; no class is built), as plain
+    data, with the linked targets filled in (``model.il_mask`` from ``causal_mask.il``, ...), so
+    ``compose(...)["model"]`` are :class:`CoIRLModule`'s keyword arguments."""
+    import contextlib
+    import io
+
+    import yaml
+
+    from coirl.config import expand_configs
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+        lightning_main(["fit", *expand_configs(list(argv)), "--print_config"])
+    cfg = yaml.safe_load(out.getvalue())
+    for source, target in LINKS:
+        (sg, sk), (tg, tk) = source.split("."), target.split(".")
+        cfg[tg][tk] = cfg[sg][sk]
+    return cfg
+
+
 def set_threads(n: int | None) -> None:
     """``--num_threads``: torch's intra-op threads for this process (None: leave torch's default).
 

@@ -161,9 +161,13 @@ class CoIRLModule(pl.LightningModule):
         return [c for c in (RNGState(), TestReport(self.test_output)) if type(c) not in have]
 
     # ----------------------------------------------------------------- training
+    def losses(self, batch: dict, step: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, dict]]:
+        """The weighted loss parts of iteration ``step`` on ``batch``, the diagnostics and the actors'
+        outputs on frame T (:func:`coirl.objective.training_objective`)."""
+        return training_objective(self.planner, self.nets, self.strategy, batch, step, self.reward_cfg, self.hparams)
+
     def training_step(self, batch: dict, batch_idx: int) -> dict:
-        parts, diag, outs = training_objective(self.planner, self.nets, self.strategy, batch, self.global_step,
-                                               self.reward_cfg, self.hparams)
+        parts, diag, outs = self.losses(batch, self.global_step)
         total = sum(parts.values())
         idle: list[nn.Parameter] = []
         if self.trainer.world_size > 1:

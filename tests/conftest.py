@@ -37,16 +37,12 @@ def cli_args(world: Path, *configs: str, extra: tuple[str, ...] = ()) -> list[st
 
 
 def composed_config(*configs: str, extra: tuple[str, ...] = ()) -> dict:
-    """The config ``coirl fit --config C ...`` composes (``--print_config``), as a dict."""
-    import contextlib
-    import io
+    """The config ``coirl fit --config C ...`` composes (``--print_config``), as a dict, without
+    the linked targets (they are not options of their own)."""
+    from coirl.lightning_cli import LINKS, compose
 
-    import yaml
-
-    from coirl.cli import run
-
-    out = io.StringIO()
-    args = [a for c in configs for a in ("--config", str(REPO / c))]
-    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
-        run(["fit", *args, *extra, "--print_config"])
-    return yaml.safe_load(out.getvalue())
+    cfg = compose([a for c in configs for a in ("--config", str(REPO / c))] + list(extra))
+    for _, target in LINKS:
+        group, key = target.split(".")
+        cfg[group].pop(key)
+    return cfg

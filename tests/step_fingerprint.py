@@ -18,7 +18,6 @@ import math
 import os
 from pathlib import Path
 
-import torch
 
 REFERENCE = Path(__file__).resolve().parent / "reference" / "one_step.json"
 # Loss values and parameter sums agree bit for bit on the machine that wrote the file; another

@@ -58,7 +58,7 @@ def _rl_losses(m: CoIRLModule, batch: dict, cur: dict) -> tuple[dict, dict]:
 
 
 def _compute_losses(m: CoIRLModule, batch: dict, step: int):
-    return objective.training_objective(m.planner, m.nets, m.strategy, batch, step, m.reward_cfg, m.hparams)
+    return m.losses(batch, step)
 
 
 def test_actor_loss_reaches_rl_actor_and_backbone_only():

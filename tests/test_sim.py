@@ -24,7 +24,6 @@ from coirl.sim.metrics import scene_metrics
 from coirl.sim.planners import Planner, expert_planner
 from coirl.sim.scenes import load_scene, open_world
 from coirl.sim.tracker import Limits, track
-from tests.conftest import TINY_YAML
 
 torch.set_num_threads(1)
 D_LIDAR = 0.943713  # LIDAR_TRANSLATION[0]: lidar ahead of the rear axle
@@ -51,9 +50,7 @@ def tiny_ckpt(tiny_world, tmp_path_factory):
     path = d / "tiny.ckpt"
     torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams),
                 "datamodule_hyper_parameters": data, "pytorch-lightning_version": lightning.__version__}, path)
-    cfg = d / "sim.yaml"
-    cfg.write_text("data:\n  num_past_frames: 1\n")
-    return path, cfg, data
+    return path, data
 
 
 # ----------------------------------------------------------------------------- expert
@@ -252,7 +249,7 @@ def test_score_formula_and_comfort_derivatives():
 
 
 def _sim(world, *extra):
-    return run(["sim", "--config", TINY_YAML, "--data.dataroot", str(world), "--num_threads", "1", *extra])
+    return run(["sim", "--data.dataroot", str(world), "--num_threads", "1", *extra])
 
 
 def test_sim_cv_writes_table_json_and_gifs(tiny_world, tmp_path, capsys):
@@ -280,10 +277,9 @@ def test_sim_cv_writes_table_json_and_gifs(tiny_world, tmp_path, capsys):
 
 
 def test_sim_model_runs_the_checkpoints_deployed_actor(tiny_world, tiny_ckpt, tmp_path, capsys):
-    ckpt, cfg, _ = tiny_ckpt
+    ckpt, _ = tiny_ckpt
     out = tmp_path / "model"
-    _sim(tiny_world, "--config", str(cfg), "--ckpt_path", str(ckpt), "--scenes", "scene-0004", "--out", str(out),
-         "--no-gif")
+    _sim(tiny_world, "--ckpt_path", str(ckpt), "--scenes", "scene-0004", "--out", str(out), "--no-gif")
     assert "planner model (il actor" in capsys.readouterr().out
     rec = json.loads((out / "scene-0004.json").read_text())
     plans = np.array([t["plan_global_lidar"] for t in rec["ticks"]])
@@ -301,18 +297,23 @@ def _error(capsys, *args) -> str:
 
 
 def test_sim_bad_input_is_one_clear_error(tiny_world, tiny_ckpt, tmp_path, capsys):
-    ckpt, cfg, data = tiny_ckpt
+    ckpt, data = tiny_ckpt
     real = tmp_path / "real"  # nuScenes tables, no synth_meta.json
     (real / "v1.0-synth").mkdir(parents=True)
     shutil.copy(tiny_world / "v1.0-synth" / "sample.json", real / "v1.0-synth" / "sample.json")
-    base = ["--config", TINY_YAML]
+    base: list[str] = []
+    msg = _error(capsys, "--planner", "cv")
+    assert "--data.dataroot" in msg  # no checkpoint names a world
     msg = _error(capsys, *base, "--data.dataroot", str(real), "--planner", "cv")
     assert "not a synthetic world" in msg and "real nuScenes" in msg
     msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--planner", "cv", "--scenes", "scene-0999")
     assert "scene-0999" in msg and "scene-0001" in msg
     msg = _error(capsys, *base, "--data.dataroot", str(tiny_world))
     assert "--ckpt_path" in msg
-    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--ckpt_path", str(ckpt))  # config: 0 past frames
+    state = torch.load(ckpt, weights_only=False)  # a model of 1 past frame, data of none
+    state["datamodule_hyper_parameters"] = {**data, "num_past_frames": 0}
+    torch.save(state, tmp_path / "mismatch.ckpt")
+    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--ckpt_path", str(tmp_path / "mismatch.ckpt"))
     assert "num_past_frames" in msg
     # a checkpoint trained on a world whose cameras are 128 x 72
     other = tmp_path / "other" / "v1.0-synth"
@@ -330,6 +331,5 @@ def test_sim_bad_input_is_one_clear_error(tiny_world, tiny_ckpt, tmp_path, capsy
     state = torch.load(ckpt, weights_only=False)
     state["datamodule_hyper_parameters"] = {**data, "dataroot": str(other.parent)}
     torch.save(state, tmp_path / "other.ckpt")
-    msg = _error(capsys, *base, "--config", str(cfg), "--data.dataroot", str(tiny_world),
-                 "--ckpt_path", str(tmp_path / "other.ckpt"))
+    msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--ckpt_path", str(tmp_path / "other.ckpt"))
     assert "cameras differ" in msg and "64x36 here, 128x72 there" in msg

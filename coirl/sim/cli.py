@@ -1,20 +1,21 @@
 """``coirl sim``: the deployed planner (or a baseline) in closed loop in the synthetic world.
 
-    coirl sim --config configs/demo.yaml --ckpt_path runs/demo/version_0/checkpoints/last.ckpt \\
+    coirl sim --ckpt_path runs/demo/version_0/checkpoints/last.ckpt \\
         [--scenes val|all|scene-0004,scene-0010] [--agents log|reactive] [--out DIR] \\
         [--planner model|expert|expert_tracked|cv|mean] [--data.dataroot DIR] [--no-gif]
 
-The dataroot is the config's ``data.dataroot``; the views are built with the config's data
-settings, which must be the checkpoint's (``image_size``, ``crop_top``, ``num_past_frames``,
-``normalize_mean/std``). Writes ``<out>/<scene>.json`` per scene, ``<out>/summary.json`` and
-``<out>/<scene>.gif``; prints the table and the cost per tick.
+The views are built with the data settings the checkpoint recorded (``image_size``,
+``crop_top``, ``num_past_frames``, ``normalize_mean/std``): what the planner trained on. The
+world is the checkpoint's training world, or ``--data.dataroot`` (another world of the same rig:
+its cameras are checked against the training world's). Without a checkpoint (the baselines)
+``--data.dataroot`` names the world. Writes ``<out>/<scene>.json`` per scene,
+``<out>/summary.json`` and ``<out>/<scene>.gif``; prints the table and the cost per tick.
 """
 
 from __future__ import annotations
 
 import argparse
 import inspect
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,12 +24,11 @@ import numpy as np
 import torch
 
 from coirl.atomic import atomic_write_json, jsonable
-from coirl.config import UserError, config_bases
+from coirl.config import UserError
 from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
 from coirl.sim.metrics import COMFORT, summarise, scene_metrics
 from coirl.sim.planners import PLANNERS, Planner, cv_planner, expert_planner, mean_planner, model_planner
 
-VIEW_KEYS = ("image_size", "crop_top", "num_past_frames", "normalize_mean", "normalize_std")
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS", "Col", "ColAF", "Prog_m")
 METRIC_OF = {"NC": "nc", "DAC": "dac", "EP": "ep", "TTC": "ttc", "C": "comfort", "PDMS": "pdms", "Col": "collisions",
              "ColAF": "at_fault_collisions", "Prog_m": "progress_m"}
@@ -43,13 +43,14 @@ class _Parser(argparse.ArgumentParser):
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = _Parser(prog="coirl sim", description="closed-loop evaluation in the synthetic world")
-    ap.add_argument("--config", required=True, action="append", help="a coirl fit config (repeat to overlay)")
-    ap.add_argument("--ckpt_path", default=None, help="a checkpoint written by coirl fit (needed by --planner model)")
+    ap.add_argument("--ckpt_path", default=None, help="a checkpoint written by coirl fit (needed by --planner model); "
+                                                      "its data settings build the views")
     ap.add_argument("--scenes", default="val", help="a split (val, train, all) or scene names, comma separated")
     ap.add_argument("--agents", default="log", choices=AGENT_MODES)
     ap.add_argument("--planner", default="model", choices=PLANNERS)
     ap.add_argument("--out", default=None, help="output folder (default runs/sim/<planner>-<agents>)")
-    ap.add_argument("--data.dataroot", dest="dataroot", default=None)
+    ap.add_argument("--data.dataroot", dest="dataroot", default=None,
+                    help="the world to drive in (default: the checkpoint's training world)")
     ap.add_argument("--data.version", dest="version", default=None)
     ap.add_argument("--gif", default=True, action=argparse.BooleanOptionalAction, help="write a GIF per scene")
     ap.add_argument("--num_threads", type=int, default=None, help="torch intra-op threads (1 on shared cores)")
@@ -57,30 +58,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
-def data_settings(configs: list[str], dataroot: str | None = None, version: str | None = None) -> dict:
-    """The ``data`` section of the configs (with their ``# base:`` chains), over the DataModule's defaults."""
-    from omegaconf import OmegaConf
-
+def data_settings(ckpt_data: dict | None, dataroot: str | None = None, version: str | None = None) -> dict:
+    """The DataModule's defaults, updated by the data settings a checkpoint recorded
+    (``datamodule_hyper_parameters``), then by ``--data.dataroot`` / ``--data.version``."""
     from coirl.datamodules import NuScenesDataModule
 
-    files = [f for c in configs for f in config_bases(c)]
-    try:
-        cfg = OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.load(f) for f in files]), resolve=True)
-    except Exception as err:  # noqa: BLE001 - a YAML or interpolation error of the user's file
-        raise UserError(f"--config {configs[-1]}: {err}") from None
-    data = (cfg or {}).get("data") or {}
-    if isinstance(data, dict) and "init_args" in data:
-        data = data["init_args"] or {}
     sig = inspect.signature(NuScenesDataModule.__init__)
     out = {k: p.default for k, p in sig.parameters.items() if k != "self"}
-    unknown = set(data) - set(out)
-    if unknown:
-        raise UserError(f"--config: unknown data keys {sorted(unknown)}")
-    out.update(data)
+    out.update({k: v for k, v in (ckpt_data or {}).items() if k in out})
     if dataroot is not None:
         out["dataroot"] = dataroot
     if version is not None:
         out["version"] = version
+    if not out.get("dataroot"):
+        raise UserError("coirl sim: --data.dataroot is needed (no --ckpt_path names a training world)")
     return out
 
 
@@ -88,23 +79,12 @@ def _as_list(v) -> list:
     return [float(x) for x in v] if isinstance(v, (list, tuple)) else [float(v)]
 
 
-def check_checkpoint(ckpt_data: dict, data: dict, world) -> list[str]:
-    """Refuse a checkpoint whose views or cameras differ from what the simulator will give it.
-
-    Returns notes (checks that could not be made). Raises :class:`UserError`: the config's view
-    settings differ from the checkpoint's, or the checkpoint's training world (when readable)
-    has another camera setup (size, intrinsics, mounting) than this world.
-    """
+def check_cameras(ckpt_data: dict, world) -> list[str]:
+    """Refuse a checkpoint whose training world (when readable) has another camera setup (size,
+    intrinsics, mounting) than the world it is to drive in. Returns notes (checks that could not
+    be made)."""
     from coirl.sim.scenes import read_calibration
 
-    from coirl.datamodules import NuScenesDataModule
-
-    defaults = {k: p.default for k, p in inspect.signature(NuScenesDataModule.__init__).parameters.items()}
-    for k in VIEW_KEYS:  # a key the checkpoint lacks predates it: the DataModule's default then
-        a, b = ckpt_data.get(k, defaults.get(k)), data.get(k, defaults.get(k))
-        if a is not None and b is not None and _as_list(a) != _as_list(b):
-            raise UserError(f"--ckpt_path was trained on data.{k}={a}; the config gives {b}: the planner would see "
-                            f"other views than it was trained on (use the checkpoint's config)")
     root, version = ckpt_data.get("dataroot"), ckpt_data.get("version", world.version)
     if root is None:
         return ["the checkpoint does not name its training dataroot: its camera setup was not checked"]
@@ -122,22 +102,16 @@ def check_checkpoint(ckpt_data: dict, data: dict, world) -> list[str]:
     return []
 
 
-def build_planner(args, data: dict, world) -> tuple[Planner, Inputs | None, str, list[str]]:
-    """(planner, view inputs for image planners, a description, notes)."""
+def build_planner(args, module, ckpt_data: dict, data: dict, world) -> tuple[Planner, Inputs | None, str, list[str]]:
+    """(planner, view inputs for image planners, a description, notes); ``module``: the
+    checkpoint's (or None), ``data``: :func:`data_settings`."""
     from coirl.sim.batch import ViewSpec
 
     notes: list[str] = []
-    module = None
-    if args.ckpt_path is not None:
-        from coirl.export import load_checkpoint
-
-        module, _ = load_checkpoint(args.ckpt_path)
-        module.eval()
     if args.planner == "model":
         if module is None:
             raise UserError("--planner model needs --ckpt_path (a checkpoint written by coirl fit)")
-        state = torch.load(args.ckpt_path, map_location="cpu", weights_only=False)
-        notes += check_checkpoint(state.get("datamodule_hyper_parameters") or {}, data, world)
+        notes += check_cameras(ckpt_data, world)
         spec = ViewSpec(tuple(int(v) for v in data["image_size"]), int(data["crop_top"]),
                         tuple(data["normalize_mean"]), tuple(data["normalize_std"]), int(data["num_past_frames"]))
         if int(module.hparams.num_past_frames) != spec.num_past_frames:
@@ -216,10 +190,16 @@ def sim_main(argv: list[str]) -> dict:
         torch.set_num_threads(args.num_threads)
     from coirl.sim.scenes import load_scene, open_world, select_scenes
 
-    data = data_settings(args.config, args.dataroot, args.version)
+    module, ckpt_data = None, {}
+    if args.ckpt_path is not None:
+        from coirl.export import load_checkpoint
+
+        module, ckpt_data = load_checkpoint(args.ckpt_path)
+        module.eval()
+    data = data_settings(ckpt_data, args.dataroot, args.version)
     world = open_world(data["dataroot"], data["version"])
     names = select_scenes(world, args.scenes)
-    planner, inputs, desc, notes = build_planner(args, data, world)
+    planner, inputs, desc, notes = build_planner(args, module, ckpt_data, data, world)
     for n in notes:
         print(f"coirl sim: note: {n}", file=sys.stderr)
     out = Path(args.out or f"runs/sim/{planner.name}-{args.agents}")
