@@ -15,6 +15,7 @@ brings itself (:meth:`configure_callbacks`).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from typing import Any
 
@@ -30,11 +31,14 @@ from coirl.model import Critic, LatentWorldModel
 from coirl.model.planner import Planner
 from coirl.objective import CRITIC_METHODS, RL_METHODS, SAMPLERS, Nets, training_objective
 from coirl.rewards import RewardConfig
+from coirl.rl.losses import IMITATION_NORMS
 from coirl.rl.sampling import ESTIMATORS
 from coirl.schedule import warmup_cosine
 from coirl.strategy import get_strategy
 
 NAN_POLICIES = ("raise", "skip")
+PGGS_FORMS = ("paper", "release")
+OPTIMIZER_LAYOUTS = ("per_side", "single")  # the strategy's IL and RL sides, or one AdamW (the release)
 PLAN_ANCHORS = ("none", "mean")
 # Before the Planner existed the module held these directly: checkpoints of then name them so.
 PLANNER_KEYS = ("encoder.", "actors.", "temporal.", "motion.")
@@ -51,6 +55,9 @@ class CoIRLModule(pl.LightningModule):
         ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6, depth_bins: int = 64,
         depth_range: float = 61.2, wm_layers: int = 2, critic_layers: int = 2,
         num_past_frames: int = 0, temporal_fusion: str = "early",
+        # the releases' architecture details (configs/pieces/model_paper.yaml sets them; docs/fidelity.md)
+        query_decoder: str = "detr", depth_start: float = 1.0, backbone_dropout: float = 0.0,
+        backbone_drop_path: float = 0.2, imitation_norm: str = "valid",
         # planning (paper s.3.1-3.3): masks, sigma bounds, inputs
         n_steps: int = 6, n_modes: int = 3, il_mask: str = "none", rl_mask: str = "inverse",
         sigma_min: float = 0.2, sigma_max: float = 5.0, plan_anchor: str = "none", prev_frame_loss: bool = True,
@@ -60,9 +67,10 @@ class CoIRLModule(pl.LightningModule):
         rl_method: str = "adcgs", sampling: str = "step_aware", pg_estimator: str = "score_function",
         group_size: int = 32, alpha: float = 0.2, wm_state_grad: bool = True, gamma: float = 0.5,
         beta: float = 0.005, rl_weight: float = 1.0, critic_weight: float = 1.0, ppo_clip: float = 0.2,
-        cql_alpha: float = 1.0, reward: dict[str, Any] | None = None,
+        cql_alpha: float = 1.0, reward: RewardConfig = RewardConfig(), pggs_form: str = "paper",
         # optimisation (LAW: AdamW 5e-5, backbone x0.1, 500 warm-up iterations, cosine, clip 35)
         lr: float = 5e-5, rl_lr: float | None = None, weight_decay: float = 0.01, backbone_lr_mult: float = 0.1,
+        optimizer: str = "per_side",
         warmup_steps: int = 500, warmup_ratio: float = 1.0 / 3.0, min_lr_ratio: float = 1e-3,
         grad_clip: float | None = 35.0, nan_policy: str = "raise",
         # evaluation (not hyperparameters: a checkpoint's values must not override them at test time)
@@ -76,16 +84,19 @@ class CoIRLModule(pl.LightningModule):
         self.automatic_optimization = False
         self.strategy = get_strategy(strategy)
         self._check_options()
-        try:
-            self.reward_cfg = RewardConfig(**(reward or {}))
+        try:  # a RewardConfig from the CLI (its keys merge across config files), a dict from a checkpoint
+            self.reward_cfg = reward if isinstance(reward, RewardConfig) else RewardConfig(**(reward or {}))
         except TypeError as err:
             raise UserError(f"model.reward: {err}") from None
+        self.hparams["reward"] = dataclasses.asdict(self.reward_cfg)  # plain data in checkpoints
         st = self.strategy
         self.planner = Planner(
             actors={n: {"il": il_mask, "rl": rl_mask}[n] for n in st.actors}, stochastic=[st.rl] if st.rl else [],
             deploy=deploy_actor, backbone=backbone, backbone_weights=backbone_weights,
             small_cnn_channels=small_cnn_channels, embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims,
             dropout=dropout, queries_per_view=queries_per_view, depth_bins=depth_bins, depth_range=depth_range,
+            depth_start=depth_start, decoder=query_decoder, backbone_dropout=backbone_dropout,
+            backbone_drop_path=backbone_drop_path,
             num_past_frames=num_past_frames, temporal_fusion=temporal_fusion, n_steps=n_steps, n_modes=n_modes,
             sigma_min=sigma_min, sigma_max=sigma_max, ego_status=ego_status, motion=motion)
         if rl_init_from_il and {"il", "rl"} <= set(st.actors):
@@ -110,6 +121,13 @@ class CoIRLModule(pl.LightningModule):
         check_choice("model.nan_policy", hp.nan_policy, NAN_POLICIES)
         check_choice("model.plan_anchor", hp.plan_anchor, PLAN_ANCHORS)
         check_choice("model.pg_estimator", hp.pg_estimator, ESTIMATORS)
+        check_choice("model.imitation_norm", hp.imitation_norm, IMITATION_NORMS)
+        check_choice("model.pggs_form", hp.pggs_form, PGGS_FORMS)
+        check_choice("model.optimizer", hp.optimizer, OPTIMIZER_LAYOUTS)
+        if hp.optimizer == "single" and hp.rl_lr is not None:
+            raise UserError("model.rl_lr needs model.optimizer per_side (one optimiser has one learning rate)")
+        if hp.pggs_form == "release" and hp.sampling != "step_aware":
+            raise UserError("model.pggs_form='release' truncates group i at step i: it needs model.sampling step_aware")
         if hp.pg_estimator == "release" and hp.rl_method == "ppo_lite":
             raise UserError("model.pg_estimator='release' takes log pi at reparameterised samples of the current "
                             "policy; model.rl_method='ppo_lite' samples the behaviour policy: use pg_estimator "
@@ -130,7 +148,8 @@ class CoIRLModule(pl.LightningModule):
         self.critic = self.reference_critic = None
         if rl is not None and hp.rl_method in CRITIC_METHODS:
             self.critic = Critic(embed_dims=hp.embed_dims, num_layers=hp.critic_layers, num_heads=hp.num_heads,
-                                 ffn_dims=hp.ffn_dims, dropout=hp.dropout)
+                                 ffn_dims=hp.ffn_dims, dropout=hp.dropout,
+                                 query_std=1.0 if hp.query_decoder == "release" else 0.02)
             self.reference_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.behaviour_actor = (copy.deepcopy(self.planner.actors[rl]).requires_grad_(False)
                                 if hp.rl_method == "ppo_lite" and rl is not None else None)
@@ -352,11 +371,16 @@ class CoIRLModule(pl.LightningModule):
 
     def configure_optimizers(self):
         """One AdamW per side of :attr:`Strategy.optimizers` (``lr`` for the IL side, ``rl_lr`` for
-        the RL side); the backbone in its own group at ``lr x backbone_lr_mult``; warm-up + cosine."""
+        the RL side), or with ``optimizer: single`` one AdamW over every part (the release: one
+        gradient clip over all parameters); the backbone in its own group at ``lr x
+        backbone_lr_mult``; warm-up + cosine."""
         hp = self.hparams
         parts = self._param_parts()
+        layout = self.strategy.optimizers
+        if hp.optimizer == "single":
+            layout = (("il", tuple(n for _, names in layout for n in names)),)
         opts = []
-        for side, names in self.strategy.optimizers:
+        for side, names in layout:
             lr = hp.lr if side == "il" or hp.rl_lr is None else hp.rl_lr
             rest = [p for n in names if n != "backbone" for p in parts[n]]
             groups = ([{"params": parts["backbone"], "lr": hp.lr * hp.backbone_lr_mult}] if "backbone" in names else [])

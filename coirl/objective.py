@@ -58,13 +58,16 @@ class Rollout:
     """Group samples of one RL step: K groups of G trajectories per sample (K = n step-aware, 1 naive).
 
     ``actions [B, K, G, n, 2]`` (detached), ``logp [B, K, G]`` (sum_t log pi_t under the current
-    policy), ``logp_old`` (under the behaviour policy, PPO-lite) or None, ``returns [B, K, G]``,
+    policy; ``logp_steps [B, K, G, n]`` per step), ``logp_old`` (under the behaviour policy,
+    PPO-lite) or None, ``rewards [B, K, G, n]`` and ``returns [B, K, G]`` (their sum),
     ``state [B, N_t, D]`` (the RL actor's detached tokens).
     """
 
     actions: Tensor
     logp: Tensor
+    logp_steps: Tensor
     logp_old: Tensor | None
+    rewards: Tensor
     returns: Tensor
     state: Tensor
 
@@ -86,12 +89,13 @@ def il_objective(world_model: nn.Module, batch: dict, cur: dict, prev: dict, hp:
     """L_IL = L_imi + alpha L_wm, and with ``prev_frame_loss`` L_imi on frame T-3 (paper s.3.1).
 
     ``cur`` / ``prev`` are the IL actor's outputs on frames T and T-3. Reads ``alpha``,
-    ``wm_state_grad``, ``prev_frame_loss``. Returns the weighted parts ``imi``, ``wm``, ``imi_prev``.
+    ``wm_state_grad``, ``prev_frame_loss``, ``imitation_norm``. Returns the weighted parts ``imi``, ``wm``, ``imi_prev``.
     """
-    parts = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"]),
+    norm = hp["imitation_norm"]
+    parts = {"imi": L.imitation_l1(cur["mu"], batch["ego_fut_trajs"], batch["ego_fut_masks"], norm),
              "wm": hp["alpha"] * wm_loss(world_model, cur, prev, hp["wm_state_grad"])}
     if hp["prev_frame_loss"]:
-        parts["imi_prev"] = L.imitation_l1(prev["mu"], batch["ego_fut_trajs_prev"], batch["ego_fut_masks_prev"])
+        parts["imi_prev"] = L.imitation_l1(prev["mu"], batch["ego_fut_trajs_prev"], batch["ego_fut_masks_prev"], norm)
     return parts
 
 
@@ -123,8 +127,20 @@ def adcgs(nets: Nets, ro: Rollout, batch: dict, reward_cfg: RewardConfig, hp: Ma
 
 
 def pggs(nets: Nets, ro: Rollout, batch: dict, reward_cfg: RewardConfig, hp: Mapping) -> RLTerms:
-    """Naive policy gradient with group sampling ("w/o wm"): A = z-score_G(R), no critic."""
-    advantage = adv_fns.pggs(ro.returns, unbiased=hp["pg_estimator"] == "release")["advantage"]
+    """Naive policy gradient with group sampling ("w/o wm"): A = z-score_G(R), no critic.
+
+    ``pggs_form: paper`` (the paper's equation): R and log pi over all n steps, the mean over the
+    groups. ``release`` (the release's ``loss_rl_group_sampling``, step-aware groups): group i
+    sums the rewards and log pi of steps t <= i only, and the n groups' losses are summed.
+    """
+    unbiased = hp["pg_estimator"] == "release"
+    if hp["pggs_form"] == "release":
+        n = ro.rewards.shape[-1]
+        upto = torch.ones(n, n, device=ro.rewards.device).tril().bool()[None, :, None, :]  # [1, n(i), 1, n(t)]: t <= i
+        returns, logp = (ro.rewards * upto).sum(-1), (ro.logp_steps * upto).sum(-1)  # [B, n, G]
+        advantage = adv_fns.pggs(returns, unbiased=unbiased)["advantage"]
+        return {"act": -(advantage.detach() * logp).mean(dim=(0, 2)).sum()}, {}, advantage
+    advantage = adv_fns.pggs(ro.returns, unbiased=unbiased)["advantage"]
     return {"act": L.actor_loss(ro.logp, advantage)}, {}, advantage
 
 
@@ -179,10 +195,11 @@ def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: 
             )
         s = sampler(old["mu"], old["sigma"], hp["group_size"], estimator=hp["pg_estimator"])
         logp_old = s["logp"].detach()
-        logp = gaussian_log_prob(s["actions"], mu[:, None, None], sigma[:, None, None]).sum(-1)
+        logp_steps = gaussian_log_prob(s["actions"], mu[:, None, None], sigma[:, None, None])
+        logp = logp_steps.sum(-1)
     else:
         s = sampler(mu, sigma, hp["group_size"], estimator=hp["pg_estimator"])
-        logp_old, logp = None, s["logp"]
+        logp_old, logp, logp_steps = None, s["logp"], s["logp_steps"]
     actions = s["actions"]  # [B, K, G, n, 2]; logp [B, K, G]
     K, G = actions.shape[1], actions.shape[2]
     terms = compute_rewards(actions.reshape(B, K * G, n, 2), batch, reward_cfg)
@@ -194,7 +211,7 @@ def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: 
         **{f"reward_{k}": v.mean() for k, v in terms.items() if k != "reward"},
         **{f"sigma_step{i + 1}": sigma[:, i].mean() for i in range(n)},
     }
-    return Rollout(actions, logp, logp_old, returns, cur["tokens"].detach()), rewards, diag
+    return Rollout(actions, logp, logp_steps, logp_old, rewards, returns, cur["tokens"].detach()), rewards, diag
 
 
 def rl_objective(planner: nn.Module, nets: Nets, batch: dict, cur: dict, prev: dict | None, reward_cfg: RewardConfig,

@@ -310,18 +310,20 @@ def raster_collisions(positions: np.ndarray, occupancy: np.ndarray, footprint: t
     """Whether the ego footprint at each waypoint hits an occupied cell.
 
     Args:
-        positions: ``[B, n, 2]`` cumulative waypoints (x lateral, y forward).
+        positions: ``[B, n, 2]`` (or ``[B, M, n, 2]``: M trajectories per sample) cumulative
+            waypoints (x lateral, y forward).
         occupancy: ``uint8 [B, n, 200, 200]`` from :func:`rasterize_agents`.
         footprint: ``(rr, cc)`` from :func:`ego_footprint_cells`.
 
     Returns:
-        ``bool [B, n]``.
+        ``bool [B, n]`` (or ``[B, M, n]``).
     """
     rr, cc = footprint
     pos = np.asarray(positions, dtype=np.float64)
-    rows = (BEV_SIZE - (2.0 * pos[..., 1:2] + rr)).astype(np.int32).clip(0, BEV_SIZE - 1)  # [B, n, K]
-    cols = (2.0 * pos[..., 0:1] + cc).astype(np.int32).clip(0, BEV_SIZE - 1)
-    b, n = pos.shape[:2]
-    bi = np.arange(b)[:, None, None]
-    ti = np.arange(n)[None, :, None]
-    return occupancy[bi, ti, rows, cols].any(axis=-1)
+    b, n = pos.shape[0], pos.shape[-2]
+    flat = pos.reshape(b, -1, n, 2)  # [B, M, n, 2]
+    rows = (BEV_SIZE - (2.0 * flat[..., 1:2] + rr)).astype(np.int32).clip(0, BEV_SIZE - 1)  # [B, M, n, K]
+    cols = (2.0 * flat[..., 0:1] + cc).astype(np.int32).clip(0, BEV_SIZE - 1)
+    bi = np.arange(b)[:, None, None, None]
+    ti = np.arange(n)[None, None, :, None]
+    return occupancy[bi, ti, rows, cols].any(axis=-1).reshape(pos.shape[:-1])

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from coirl.config import UserError
-from coirl.model.perception import LatentExtractor, decode_queries, query_decoder
+from coirl.model.perception import LatentExtractor, decode_queries, query_decoder, release_decoder
 
 MASKS: tuple[str, ...] = ("none", "ar", "inverse")
 
@@ -98,6 +98,7 @@ class Actor(nn.Module):
         latent: dict | None = None,
         stochastic: bool = True,
         ego_status_dims: int = 0,
+        decoder: str = "detr",
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -108,13 +109,15 @@ class Actor(nn.Module):
         self.num_heads = num_heads
         self.sigma_min = sigma_min
         self.sigma_max = sigma_max
-        latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout)
+        latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout, decoder=decoder)
         latent_kwargs.update(latent or {})
         if latent_kwargs["embed_dims"] != embed_dims:
             raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
         self.latent = LatentExtractor(**latent_kwargs)
+        self.decoder = decoder
         self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims))  # N(0, 1), as nn.Embedding
-        self.waypoint_decoder = query_decoder(embed_dims, num_heads, ffn_dims, dropout, 1)
+        self.waypoint_decoder = (release_decoder(embed_dims, num_heads, ffn_dims, dropout)[0] if decoder == "release"
+                                 else query_decoder(embed_dims, num_heads, ffn_dims, dropout, 1))
         self.waypoint_attn: nn.MultiheadAttention | None = None
         self.mask = "none"
         self.set_mask(mask)
@@ -162,6 +165,8 @@ class Actor(nn.Module):
         read nearly the same tokens and came out equal (measured: std across the steps 0.000
         at initialisation), and the planning head gave every step the same displacement.
         """
+        if self.decoder == "release":  # nn.TransformerDecoder: tgt = the queries, memory = the tokens
+            return self.waypoint_decoder(self.waypoint_queries.unsqueeze(0).expand(tokens.shape[0], -1, -1), tokens)
         return decode_queries(self.waypoint_decoder, self.waypoint_queries, tokens, content_from_queries=True)
 
     def refine(self, wp: Tensor) -> Tensor:

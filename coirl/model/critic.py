@@ -23,10 +23,11 @@ class Critic(nn.Module):
         num_heads: int = 8,
         ffn_dims: int = 1024,
         dropout: float = 0.1,
+        query_std: float = 0.02,
     ) -> None:
         super().__init__()
         self.embed_dims = embed_dims
-        self.value_query = nn.Parameter(torch.randn(1, embed_dims) * 0.02)
+        self.value_query = nn.Parameter(torch.randn(1, embed_dims) * query_std)  # the release: std 1
         self.decoder = transformer_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers)
         self.value_head = mlp([embed_dims, embed_dims, embed_dims, 1])
 

@@ -157,13 +157,23 @@ class _SwinTrunk(nn.Module):
 
     Keys ``features.*`` / ``norm.*`` match a torchvision ``swin_t`` state_dict.
     ``forward``: ``[N, 3, H, W] -> [N, 768, H/32, W/32]``.
+
+    Regularisation: ``dropout`` after the attention projection and in the MLP (torchvision's
+    ``dropout``) and, when > 0, after the patch embedding (mmaction's ``pos_drop``): together the
+    places of the releases' ``drop_rate`` (0.2); ``drop_path`` the stochastic depth over the 12
+    blocks (releases 0.1; torchvision's ``swin_t`` 0.2, the default here).
     """
 
     out_channels = 768
 
-    def __init__(self) -> None:
+    def __init__(self, dropout: float = 0.0, drop_path: float = 0.2) -> None:
         super().__init__()
-        net = torchvision.models.swin_t(weights=None)
+        from torchvision.models.swin_transformer import SwinTransformer
+
+        net = SwinTransformer(patch_size=[4, 4], embed_dim=96, depths=[2, 2, 6, 2], num_heads=[3, 6, 12, 24],
+                              window_size=[7, 7], stochastic_depth_prob=drop_path, dropout=dropout)  # = swin_t
+        if dropout > 0:
+            net.features[0].append(nn.Dropout(dropout))  # no parameter: the state-dict keys are swin_t's
         self.features = net.features
         self.norm = net.norm
 
@@ -263,7 +273,8 @@ class ImageEncoder(nn.Module):
     """Shared image encoder: backbone (last stage only) + Linear projection to ``embed_dims``.
 
     ``forward(img [B, V, 3, H, W]) -> (feats [B, V, h*w, D], (h, w))``.
-    ``weights``: None (random init, no downloads), ``"imagenet"`` (torchvision's ImageNet-1k
+    ``dropout`` / ``drop_path``: Swin-T's regularisation (:class:`_SwinTrunk`; ignored by the
+    other backbones). ``weights``: None (random init, no downloads), ``"imagenet"`` (torchvision's ImageNet-1k
     weights from the torch hub cache, downloaded once) or a local state_dict file
     (:func:`resolve_backbone_weights`). Loaded weights are kept for frame T when early
     fusion widens the first convolution; the past frames' channels start at zero.
@@ -277,6 +288,8 @@ class ImageEncoder(nn.Module):
         small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128),
         frozen_bn: bool = False,
         in_frames: int = 1,
+        dropout: float = 0.0,
+        drop_path: float = 0.2,
     ) -> None:
         super().__init__()
         if in_frames < 1:
@@ -285,7 +298,7 @@ class ImageEncoder(nn.Module):
             raise UserError(f"ImageEncoder: unknown backbone {backbone!r}; allowed: {', '.join(BACKBONES)}")
         path = resolve_backbone_weights(backbone, weights)  # before the (slow) build: errors come first
         if backbone == "swin_t":
-            self.backbone: nn.Module = _SwinTrunk()
+            self.backbone: nn.Module = _SwinTrunk(dropout, drop_path)
         elif backbone in _RESNET_CHANNELS:
             self.backbone = _ResNetTrunk(backbone, frozen_bn)
         else:
@@ -377,8 +390,9 @@ class PositionEncoder(nn.Module):
         v = (torch.arange(h, device=dev, dtype=torch.float32) + 0.5) * (img_h / h)
         vv, uu = torch.meshgrid(v, u, indexing="ij")  # [h, w]
         d = self.depths.to(dev)
-        uu = uu.reshape(-1, 1) * d  # [hw, K]
-        vv = vv.reshape(-1, 1) * d
+        d_xy = d.clamp_min(1e-5)  # the releases scale u, v by max(d, 1e-5): a depth-0 bin keeps its ray
+        uu = uu.reshape(-1, 1) * d_xy  # [hw, K]
+        vv = vv.reshape(-1, 1) * d_xy
         dd = d.expand_as(uu)
         pts = torch.stack([uu, vv, dd, torch.ones_like(dd)], dim=-1)  # [hw, K, 4]
         if torch.compiler.is_exporting():  # coirl export: ONNX has no matrix inverse
@@ -459,11 +473,32 @@ def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memor
     return tgt
 
 
+DECODERS: tuple[str, ...] = ("release", "detr")
+
+
+def release_decoder(embed_dims: int, num_heads: int, ffn_dims: int, dropout: float, num_layers: int = 1,
+                    copies: int = 1) -> nn.ModuleList:
+    """``copies`` :func:`transformer_decoder` of ``num_layers`` layers, all deep copies of ONE layer,
+    so they start from identical weights (the releases build their view decoders so)."""
+    layer = nn.TransformerDecoderLayer(embed_dims, num_heads, dim_feedforward=ffn_dims, dropout=dropout, batch_first=True)
+    return nn.ModuleList(nn.TransformerDecoder(layer, num_layers=num_layers) for _ in range(copies))
+
+
 class LatentExtractor(nn.Module):
     """Per-actor latent state: learned view queries decoded per view from position-embedded tokens.
 
-    View ``v``'s decoder (:class:`QueryDecoderLayer` x ``num_layers``) reads only that view's
-    tokens: keys ``feats[:, v] + position_encoder(...)[:, v]``, values ``feats[:, v]``.
+    View ``v``'s decoder reads only that view's tokens. Two forms (``decoder``):
+
+    - ``"release"`` (LAW's and CoIRL-AD's releases, ``waypoint_query_decoder.py``): one post-norm
+      ``nn.TransformerDecoder`` layer per view, the six deep copies of one layer (identical
+      initial weights); tgt = the view queries themselves (drawn ``randn``, std 1), memory =
+      ``feats + pos`` as keys and values.
+    - ``"detr"`` (ours, :class:`QueryDecoderLayer`): the content starts at zero, the queries are
+      positions added to q and k, keys ``feats + pos`` and values ``feats``; view queries x 0.02,
+      six independently drawn decoders. Measured on the synthetic world the release's form kept
+      the sample-independent queries and positions in the residual stream (token std across
+      samples 0.01 of the token scale with a random small CNN).
+
     ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw) -> tokens [B, V*Q, D]``.
     """
 
@@ -478,15 +513,24 @@ class LatentExtractor(nn.Module):
         depth_bins: int = 64,
         depth_range: float = 61.2,
         num_layers: int = 1,
+        decoder: str = "detr",
+        depth_start: float = 1.0,
     ) -> None:
         super().__init__()
+        if decoder not in DECODERS:
+            raise ValueError(f"LatentExtractor: decoder {decoder!r} is not one of {', '.join(DECODERS)}")
         self.num_views = num_views
         self.queries_per_view = queries_per_view
-        self.position_encoder = PositionEncoder(embed_dims, depth_bins, depth_range)
-        self.view_queries = nn.Parameter(torch.randn(num_views, queries_per_view, embed_dims) * 0.02)
-        self.view_decoders = nn.ModuleList(
-            query_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers) for _ in range(num_views)
-        )
+        self.decoder = decoder
+        self.position_encoder = PositionEncoder(embed_dims, depth_bins, depth_range, depth_start=depth_start)
+        if decoder == "release":
+            self.view_queries = nn.Parameter(torch.randn(num_views, queries_per_view, embed_dims))
+            self.view_decoders = release_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers, num_views)
+        else:
+            self.view_queries = nn.Parameter(torch.randn(num_views, queries_per_view, embed_dims) * 0.02)
+            self.view_decoders = nn.ModuleList(
+                query_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers) for _ in range(num_views)
+            )
 
     @property
     def num_tokens(self) -> int:
@@ -505,6 +549,11 @@ class LatentExtractor(nn.Module):
                 f"LatentExtractor: lidar2img {tuple(lidar2img.shape)} does not match feats {tuple(feats.shape)}"
             )
         pos = self.position_encoder(lidar2img, hw, img_hw)  # [B, V, hw, D]
-        out = [decode_queries(layers, self.view_queries[v], feats[:, v], pos[:, v])
-               for v, layers in enumerate(self.view_decoders)]
+        if self.decoder == "release":
+            b = feats.shape[0]
+            out = [dec(self.view_queries[v].unsqueeze(0).expand(b, -1, -1), feats[:, v] + pos[:, v])
+                   for v, dec in enumerate(self.view_decoders)]
+        else:
+            out = [decode_queries(layers, self.view_queries[v], feats[:, v], pos[:, v])
+                   for v, layers in enumerate(self.view_decoders)]
         return torch.cat(out, dim=1)  # [B, V*Q, D]

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from coirl.config import UserError, check_choice
 from coirl.model.actor import EGO_STATUS, Actor, ego_status_features
 from coirl.model.motion import MOTIONS, GroundMotion
-from coirl.model.perception import ImageEncoder
+from coirl.model.perception import DECODERS, ImageEncoder
 
 TEMPORAL_FUSIONS: tuple[str, ...] = ("early", "tokens")
 
@@ -51,10 +51,11 @@ class Planner(nn.Module):
         # the shared encoder (LAW: Swin-T last stage, D = 256)
         backbone: str = "swin_t", backbone_weights: str | None = None,
         small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128), embed_dims: int = 256,
+        backbone_dropout: float = 0.0, backbone_drop_path: float = 0.2,
         # each actor's latent extractor, decoders and heads
         num_heads: int = 8, ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6,
-        depth_bins: int = 64, depth_range: float = 61.2, n_steps: int = 6, n_modes: int = 3,
-        sigma_min: float = 0.2, sigma_max: float = 5.0,
+        depth_bins: int = 64, depth_range: float = 61.2, depth_start: float = 1.0, decoder: str = "detr",
+        n_steps: int = 6, n_modes: int = 3, sigma_min: float = 0.2, sigma_max: float = 5.0,
         # inputs beyond frame T
         num_past_frames: int = 0, temporal_fusion: str = "early", ego_status: str = "none", motion: str = "none",
     ) -> None:
@@ -62,6 +63,7 @@ class Planner(nn.Module):
         check_choice("model.temporal_fusion", temporal_fusion, TEMPORAL_FUSIONS)
         check_choice("model.ego_status", ego_status, tuple(EGO_STATUS))
         check_choice("model.motion", motion, MOTIONS)
+        check_choice("model.query_decoder", decoder, DECODERS)
         if num_past_frames < 0:
             raise UserError(f"model.num_past_frames must be >= 0, got {num_past_frames}")
         if motion != "none" and num_past_frames < 1:
@@ -76,16 +78,18 @@ class Planner(nn.Module):
         self.encoder = ImageEncoder(
             backbone=backbone, embed_dims=embed_dims, weights=backbone_weights, small_cnn_channels=tuple(small_cnn_channels),
             in_frames=1 + num_past_frames if temporal_fusion == "early" else 1,
+            dropout=backbone_dropout, drop_path=backbone_drop_path,
         )
         latent = dict(embed_dims=embed_dims, queries_per_view=queries_per_view, num_heads=num_heads, ffn_dims=ffn_dims,
-                      dropout=dropout, depth_bins=depth_bins, depth_range=depth_range)
+                      dropout=dropout, depth_bins=depth_bins, depth_range=depth_range, depth_start=depth_start)
         self.motion = GroundMotion() if motion == "ground" else None
         motion_dims = self.motion.out_dims if self.motion is not None else 0
         stochastic = set(stochastic)
         self.actors = nn.ModuleDict({
             name: Actor(embed_dims=embed_dims, n_steps=n_steps, n_modes=n_modes, mask=mask, num_heads=num_heads,
                         ffn_dims=ffn_dims, dropout=dropout, sigma_min=sigma_min, sigma_max=sigma_max, latent=latent,
-                        stochastic=name in stochastic, ego_status_dims=EGO_STATUS[ego_status] + motion_dims)
+                        stochastic=name in stochastic, ego_status_dims=EGO_STATUS[ego_status] + motion_dims,
+                        decoder=decoder)
             for name, mask in sorted(actors.items())
         })
         self.temporal = (nn.Linear(embed_dims * (num_past_frames + 1), embed_dims)

@@ -10,7 +10,11 @@ with every factor optional (:class:`RewardConfig`).
 - imitation_t = exp(-||p_t - p_t^e||) on cumulative positions (the release),
   or on per-step displacements (the paper's eq. 3.3 on actions).
 - collision_t = 1 - [the ego box at step t overlaps the future box at step t
-  of an agent of ``collision_agents``] (exact oriented-box SAT).  By default
+  of an agent of ``collision_agents``]: exact SAT of the box rotated to the planned heading
+  (``collision_box="oriented"``, default), of the unrotated box (``"metric"``: yaw = pi / 2,
+  the metric's box), or the ST-P3 raster of the planning metric (``"raster"``: the release's
+  reward, numpy on the CPU).  With ``collision_needs_fut_valid`` (the release) a sample whose
+  future is incomplete (``fut_valid_flag`` False) is not checked: its collision term is 1.  By default
   (``"metric"``) the agents are the planning metric's, which are the ones the
   release's reward uses: vehicles and humans with lidar + radar points, centre
   within |x| <= 15 m, |y| <= 30 m at T (the release's training pipeline keeps
@@ -54,7 +58,8 @@ class RewardConfig:
     imitation: bool = True
     imitation_on: str = "position"  # "position" (release) or "displacement" (paper eq. 3.3)
     collision: bool = True
-    collision_box: str = "oriented"  # "oriented" (planned heading) or "metric" (unrotated, yaw = pi/2)
+    collision_box: str = "oriented"  # "oriented" (planned heading), "metric" (unrotated, yaw = pi/2), "raster" (ST-P3)
+    collision_needs_fut_valid: bool = False  # the release: no collision check where fut_valid_flag is False
     collision_agents: str = "metric"  # "metric" (release), "vehicle_human" (no range / points filter), "all" (+ barriers, cones)
     map: bool = True
     map_samples: int = 3  # points per box edge, corners included; plus the centre
@@ -73,7 +78,7 @@ class RewardConfig:
     def __post_init__(self) -> None:
         checks = {
             "imitation_on": (self.imitation_on, ("position", "displacement")),
-            "collision_box": (self.collision_box, ("oriented", "metric")),
+            "collision_box": (self.collision_box, ("oriented", "metric", "raster")),
             "collision_agents": (self.collision_agents, COLLISION_AGENTS),
             "map_reduce": (self.map_reduce, ("fraction", "all")),
             "backend": (self.backend, ("torch", "fcl")),
@@ -158,6 +163,20 @@ def collision_flags(ego_boxes: Tensor, agent_boxes: Tensor, agent_valid: Tensor,
     return hit.any(dim=2)
 
 
+def raster_hits(pos: Tensor, pos_e: Tensor, boxes: Tensor, valid: Tensor, cfg: RewardConfig) -> tuple[Tensor, Tensor]:
+    """The ST-P3 raster check (:mod:`coirl.metrics.raster`, the release's reward): whether the
+    unrotated ego footprint at each waypoint of ``pos [B, M, n, 2]`` and of the expert's
+    ``pos_e [B, n, 2]`` hits an agent box of ``boxes [B, A, n, 5]`` drawn where ``valid [B, A, n]``.
+    Returns ``bool [B, M, n]`` and ``bool [B, 1, n]`` on ``pos``'s device (numpy on the CPU)."""
+    from coirl.metrics.raster import ego_footprint_cells, rasterize_agents, raster_collisions
+
+    footprint = ego_footprint_cells(cfg.ego_length, cfg.ego_width, cfg.ego_forward_offset)
+    occ = rasterize_agents(boxes.detach().float().cpu().numpy(), valid.cpu().numpy())
+    hit = raster_collisions(pos.detach().float().cpu().numpy(), occ, footprint)
+    hit_e = raster_collisions(pos_e.detach().float().cpu().numpy(), occ, footprint)[:, None]
+    return torch.from_numpy(hit).to(pos.device), torch.from_numpy(hit_e).to(pos.device)
+
+
 def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) -> dict[str, Tensor]:
     """Per-step rewards of M candidate trajectories (paper section 3.3).
 
@@ -197,14 +216,20 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
     ego_kw = dict(length=cfg.ego_length, width=cfg.ego_width, forward_offset=cfg.ego_forward_offset)
     if cfg.collision:
         _require(batch, ("agent_fut_boxes",), "compute_rewards (collision term)")
-        agents = batch["agent_fut_boxes"].to(traj)
         valid = agent_mask(batch, cfg.collision_agents).to(traj.device)
-        oriented = cfg.collision_box == "oriented"
-        ego = ego_boxes_from_plan(pos, traj, oriented=oriented, **ego_kw)
-        hit = collision_flags(ego, agents, valid, cfg.backend)  # [B, M, n]
+        if cfg.collision_box == "raster":
+            hit, hit_e = raster_hits(pos, pos_e, batch["agent_fut_boxes"], valid, cfg)
+        else:
+            agents = batch["agent_fut_boxes"].to(traj)
+            oriented = cfg.collision_box == "oriented"
+            hit = collision_flags(ego_boxes_from_plan(pos, traj, oriented=oriented, **ego_kw), agents, valid, cfg.backend)
+            hit_e = (collision_flags(ego_boxes_from_plan(pos_e[:, None], expert[:, None], oriented=oriented, **ego_kw),
+                                     agents, valid, cfg.backend) if cfg.ignore_expert_collisions else None)
         if cfg.ignore_expert_collisions:
-            ego_e = ego_boxes_from_plan(pos_e[:, None], expert[:, None], oriented=oriented, **ego_kw)
-            hit = hit & ~collision_flags(ego_e, agents, valid, cfg.backend)
+            hit = hit & ~hit_e  # [B, M, n]
+        if cfg.collision_needs_fut_valid:
+            _require(batch, ("fut_valid_flag",), "compute_rewards (collision_needs_fut_valid)")
+            hit = hit & batch["fut_valid_flag"].bool().to(hit.device)[:, None, None]
         terms["collision"] = 1.0 - hit.to(traj.dtype)
 
     if cfg.map:

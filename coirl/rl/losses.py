@@ -51,13 +51,21 @@ def bc_nll(mu: Tensor, sigma: Tensor, expert: Tensor, mask: Tensor,
     return (nll * mask.to(nll.dtype)).sum(-1).mean()
 
 
-def imitation_l1(pred: Tensor, expert: Tensor, mask: Tensor) -> Tensor:
-    """LAW's imitation loss ``L_imi``: masked L1 averaged over the valid (step, coordinate) entries.
+IMITATION_NORMS: tuple[str, ...] = ("valid", "all")
 
-    ``pred, expert [B, n, 2]``, ``mask [B, n]`` -> scalar (0 when no step is valid).
+
+def imitation_l1(pred: Tensor, expert: Tensor, mask: Tensor, norm: str = "valid") -> Tensor:
+    """The imitation loss ``L_imi``: the masked L1 of the per-step displacements.
+
+    ``pred, expert [B, n, 2]``, ``mask [B, n]`` -> scalar. ``norm``: ``"valid"`` divides the masked
+    sum by the number of valid (step, coordinate) entries of the batch (0 when none is valid), so a
+    sample with k < n valid steps weighs each of its entries n / k times more; ``"all"`` divides by
+    all ``B x n x 2`` entries, masked ones included (the releases: mmdet's ``L1Loss`` with the mask
+    as weight and no ``avg_factor``, i.e. the masked sum over the 12 entries of a sample).
     """
     m = mask.to(pred.dtype)[..., None].expand_as(pred)
-    return ((pred - expert).abs() * m).sum() / m.sum().clamp_min(1.0)
+    total = ((pred - expert).abs() * m).sum()
+    return total / (m.numel() if norm == "all" else m.sum().clamp_min(1.0))
 
 
 def world_model_mse(pred: Tensor, target: Tensor, weight: Tensor | None = None) -> Tensor:

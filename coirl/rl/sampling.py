@@ -95,7 +95,8 @@ def step_aware_sample(
 
     ``mu [B, n, 2], sigma [B, n] ->`` dict with
     ``actions [B, n, G, n, 2]`` (detached; group i equals ``mu`` exactly except at step i),
-    ``logp [B, n, G]`` (``sum_t log pi_t(a_t)``, differentiable in ``mu``, ``sigma``; see the
+    ``logp_steps [B, n, G, n]`` (``log pi_t(a_t)`` per step t) and ``logp [B, n, G]`` (their sum
+    over t; both differentiable in ``mu``, ``sigma``; see the
     module docstring for the two estimators), ``step [n]`` (the sampled step of each group).
     """
     _check(mu, sigma, group_size, estimator)
@@ -106,29 +107,31 @@ def step_aware_sample(
         groups = mu[:, None, None].repeat(1, n, group_size, 1, 1)  # [B, n(i), G, n(t), 2], from the mean
         for i in range(n):
             groups[:, i, :, i] = sample[:, i]
-        logp = release_log_prob(groups, mu[:, None, None], sigma[:, None, None]).sum(-1)
-        return {"actions": groups.detach(), "logp": logp, "step": torch.arange(n, device=mu.device)}
+        steps = release_log_prob(groups, mu[:, None, None], sigma[:, None, None])
+        return {"actions": groups.detach(), "logp_steps": steps, "logp": steps.sum(-1),
+                "step": torch.arange(n, device=mu.device)}
     mu_d, sigma_d = mu.detach(), sigma.detach()
     noise = sigma_d[:, :, None, None] * eps  # [B, n(i), G, 2]
     onehot = torch.eye(n, device=mu.device, dtype=mu.dtype)  # [n(i), n(t)]
     actions = mu_d[:, None, None] + onehot[None, :, None, :, None] * noise[:, :, :, None, :]
-    logp = gaussian_log_prob(actions, mu[:, None, None], sigma[:, None, None]).sum(-1)  # [B, n, G]
-    return {"actions": actions, "logp": logp, "step": torch.arange(n, device=mu.device)}
+    steps = gaussian_log_prob(actions, mu[:, None, None], sigma[:, None, None])  # [B, n(i), G, n(t)]
+    return {"actions": actions, "logp_steps": steps, "logp": steps.sum(-1), "step": torch.arange(n, device=mu.device)}
 
 
 def naive_sample(
     mu: Tensor, sigma: Tensor, group_size: int, generator: torch.Generator | None = None,
     estimator: str = "score_function",
 ) -> dict[str, Tensor]:
-    """Naive group sampling (all steps drawn): ``actions [B, 1, G, n, 2]`` (detached), ``logp [B, 1, G]``."""
+    """Naive group sampling (all steps drawn): ``actions [B, 1, G, n, 2]`` (detached), ``logp_steps
+    [B, 1, G, n]``, ``logp [B, 1, G]``."""
     _check(mu, sigma, group_size, estimator)
     b, n, _ = mu.shape
     eps = torch.randn(b, 1, group_size, n, 2, generator=generator, device=mu.device, dtype=mu.dtype)
     if estimator == "release":
         noise = _release_noise(mu, sigma, eps[:, 0].transpose(1, 2))  # [B, n, G, 2]
         actions = (mu[:, :, None] + noise).transpose(1, 2)[:, None]  # [B, 1, G, n, 2], not detached
-        logp = release_log_prob(actions, mu[:, None, None], sigma[:, None, None]).sum(-1)
-        return {"actions": actions.detach(), "logp": logp}
+        steps = release_log_prob(actions, mu[:, None, None], sigma[:, None, None])
+        return {"actions": actions.detach(), "logp_steps": steps, "logp": steps.sum(-1)}
     actions = mu.detach()[:, None, None] + sigma.detach()[:, None, None, :, None] * eps
-    logp = gaussian_log_prob(actions, mu[:, None, None], sigma[:, None, None]).sum(-1)
-    return {"actions": actions, "logp": logp}
+    steps = gaussian_log_prob(actions, mu[:, None, None], sigma[:, None, None])
+    return {"actions": actions, "logp_steps": steps, "logp": steps.sum(-1)}

@@ -27,6 +27,11 @@ model:
   wm_state_grad: false
   rl_init_from_il: true
   motion: ground
+  # The demo keeps our decoders, depth bins and L1 normalisation (docs/demo.md: the release's
+  # decoders measured on the demo):
+  query_decoder: detr
+  depth_start: 1.0
+  imitation_norm: valid
 data:
   dataroot: data/synth-demo
   version: v1.0-synth

@@ -12,6 +12,12 @@ model:
   queries_per_view: 6
   depth_bins: 64
   depth_range: 61.2
+  # The releases' architecture details (LAW's and CoIRL-AD's alike; docs/fidelity.md):
+  query_decoder: release  # nn.TransformerDecoder, tgt = the queries (std 1), memory = feat + pos
+  depth_start: 0.0  # PETR depth bins from 0 m
+  backbone_dropout: 0.2  # Swin-T drop_rate: attention projection, MLP and after the patch embedding
+  backbone_drop_path: 0.1
+  imitation_norm: all  # mmdet's L1Loss: the masked sum over all 12 entries of a sample
   lr: 5.0e-05
   weight_decay: 0.01
   backbone_lr_mult: 0.1
