@@ -91,6 +91,13 @@ RELEASE_MODULES: tuple[str, ...] = (
 # on validation (2.297 against 2.097 m); giving it the RL actor's ego_embed closed about half
 # of the gap at once.
 INPUT_EMBEDDINGS: tuple[str, ...] = ("ego_embed",)
+# The rest of an actor's decision path (ours, issue 24; ``exchange="decision_path"``): the
+# backward-planning attention, whose output replaces the waypoint features, and the sigma head.
+# The release does not exchange them, so after a merge the winner's waypoint decoder and planning
+# head run on the loser's attention (measured on the demo plans: an L2 transient of ~0.2 m of the
+# merged actor at the next validation).
+DECISION_PATH: tuple[str, ...] = ("waypoint_attn", "stochastic_head")
+EXCHANGES: tuple[str, ...] = ("release", "decision_path")
 KEEP, MERGE, REPLACE = "keep", "merge", "replace"
 MODES: tuple[str, ...] = ("exchange", "observe", "disabled")
 COLLISION_PROTOCOLS: tuple[str, ...] = ("raster", "exact")
@@ -147,6 +154,7 @@ class Competition(pl.Callback):
         gap_scale: float | None = None,
         collision_protocol: str = "raster",
         mode: str = "exchange",
+        exchange: str = "release",
     ) -> None:
         """See the module docstring; ``min_gap`` / ``max_gap`` are on the release score's
         scale (summed over ``every_n_steps`` iterations) and multiplied by ``gap_scale``;
@@ -154,7 +162,12 @@ class Competition(pl.Callback):
         ST-P3 raster of the metric, as the release; "exact": box overlap, on device).
         ``mode``: ``exchange`` (the paper), ``observe`` (score, decide and log, never exchange:
         what the competition would do, with both actors left to their own losses) or ``disabled``.
-        A module with one actor (LAW, the single-actor strategies) has no competition."""
+        A module with one actor (LAW, the single-actor strategies) has no competition.
+        ``exchange``: the exchanged set when ``modules`` is not given: ``release`` (the release's
+        modules, plus ``ego_embed``) or ``decision_path`` (also the waypoint attention and the sigma
+        head, where both actors have them: the whole path from tokens to plan)."""
+        if exchange not in EXCHANGES:
+            raise UserError(f"Competition.exchange={exchange!r} is not one of {', '.join(EXCHANGES)}")
         if mode not in MODES:
             raise UserError(f"Competition.mode={mode!r} is not one of {', '.join(MODES)}")
         if every_n_steps < 1:
@@ -185,6 +198,7 @@ class Competition(pl.Callback):
         self.p = p
         self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
         self._default_modules = modules is None
+        self.exchange = exchange
         self.score = score
         self.score_on = score_on
         self.collision_protocol = collision_protocol
@@ -200,7 +214,8 @@ class Competition(pl.Callback):
         if not self.active:
             return
         if self._default_modules:
-            for name in INPUT_EMBEDDINGS:
+            extra = INPUT_EMBEDDINGS + (DECISION_PATH if self.exchange == "decision_path" else ())
+            for name in extra:
                 present = [getattr(actors[k], name, None) is not None for k in ("il", "rl")]
                 if all(present) and name not in self.modules:
                     self.modules.append(name)
@@ -258,14 +273,23 @@ class Competition(pl.Callback):
             scores = trainer.strategy.reduce(scores, reduce_op="mean")
         s_il, s_rl = float(scores[0]), float(scores[1])
         action, winner = decide(s_il, s_rl, self.gap_scale * self.min_gap, self.gap_scale * self.max_gap)
+        row: dict[str, Any] = {"score_il": s_il, "score_rl": s_rl, "action": action, "winner": winner}
         if winner is not None:
             loser = "rl" if winner == "il" else "il"
             if self.mode == "exchange":
                 exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)
+                if self.score_on == "holdout" and trainer is not None:  # what the exchange did to each actor
+                    after = self.holdout_scores(trainer, pl_module)
+                    if trainer.world_size > 1:
+                        after = dict(zip(after, trainer.strategy.reduce(torch.tensor(
+                            [after["il"], after["rl"]], dtype=torch.float64, device=pl_module.device), reduce_op="mean")
+                            .tolist()))
+                    row.update(score_il_after=after["il"], score_rl_after=after["rl"])
             self.wins[winner] += 1
         self.comparisons += 1
-        step = trainer.global_step if trainer is not None else self.comparisons
-        self.history.append({"step": step, "score_il": s_il, "score_rl": s_rl, "action": action, "winner": winner})
+        row["step"] = trainer.global_step if trainer is not None else self.comparisons
+        row["exchanged"] = winner is not None and self.mode == "exchange"
+        self.history.append(row)
         if trainer is not None:
             pl_module.log_dict(
                 {

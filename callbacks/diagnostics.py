@@ -1,5 +1,6 @@
 """The paper's analysis signals (section 5.1): critic values of imagined states,
-V(s), the L2 gap between the IL and RL mean trajectories, sigma statistics.
+V(s), the L2 gap between the IL and RL mean trajectories, sigma statistics, and every other scalar
+the RL side reports (rewards, the instruments of :mod:`coirl.rl.instruments`).
 
 Logged to TensorBoard every ``every_n_steps`` iterations and kept as a history
 that is written to ``<log_dir>/diagnostics.json`` at the end of fit (atomic), so
@@ -35,9 +36,8 @@ class CompetitionDiagnostics(pl.Callback):
         row: dict[str, float] = {"step": float(trainer.global_step)}
         if "il" in plans and "rl" in plans:
             row["il_rl_gap"] = float(trajectory_gap(plans["il"], plans["rl"]).mean())
-        for k in ("v_ref_next", "v_s", "reward_mean"):
-            if k in diag:
-                row[k] = float(diag[k])
+        for k, v in diag.items():  # the RL side's scalars: values, rewards, the instruments (coirl.rl.instruments)
+            row[k] = float(v)
         for name, s in sigma.items():
             row[f"sigma_mean_{name}"] = float(s.mean())
             row[f"sigma_min_{name}"] = float(s.min())

@@ -50,21 +50,27 @@ def config_bases(path: str, seen: tuple[str, ...] = ()) -> list[str]:
 
 
 def expand_configs(argv: list[str]) -> list[str]:
-    """Replace each ``--config FILE`` by its base chain (``--config`` per file)."""
+    """Replace each ``--config FILE`` by its base chain (``--config`` per file).
+
+    A file already read earlier on the command line is not read again: ``--config
+    ablations/coirl_wo_wm.yaml --config coirl_release.yaml`` applies the release's keys on top of
+    the ablation, instead of re-reading coirl.yaml (the release preset's base) over it.
+    """
     out: list[str] = []
+    seen: set[str] = set()
     i = 0
     while i < len(argv):
         arg = argv[i]
-        if arg == "--config" and i + 1 < len(argv):
-            for c in config_bases(argv[i + 1]):
-                out += ["--config", c]
-            i += 2
-            continue
-        if arg.startswith("--config="):
-            for c in config_bases(arg.split("=", 1)[1]):
-                out += ["--config", c]
+        path = argv[i + 1] if arg == "--config" and i + 1 < len(argv) else (
+            arg.split("=", 1)[1] if arg.startswith("--config=") else None)
+        if path is None:
+            out.append(arg)
             i += 1
             continue
-        out.append(arg)
-        i += 1
+        for c in config_bases(path):
+            key = str(Path(c).resolve())
+            if key not in seen:
+                seen.add(key)
+                out += ["--config", c]
+        i += 2 if arg == "--config" else 1
     return out

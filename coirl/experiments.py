@@ -58,18 +58,19 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9.-]+", "_", name).strip("_")
 
 
+def _row_configs(plan: dict, run: dict) -> list[str]:
+    """The ``--config`` arguments of a row: its config, the plan's common overlays, its own overlays."""
+    return [a for c in [run["config"], *plan.get("common", []), *run.get("overlays", [])] for a in ("--config", c)]
+
+
 def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str]) -> dict[str, Any]:
     from coirl.config import expand_configs
     from coirl.lightning_cli import lightning_main
 
     run_dir = out / "runs" / f"{_slug(run['name'])}-seed{seed}"
     test_json = run_dir / "test.json"
-    args = ["fit", "--config", run["config"]]
-    for c in plan.get("common", []):
-        args += ["--config", c]
-    for c in run.get("overlays", []):
-        args += ["--config", c]
-    args += [
+    args = [
+        "fit", *_row_configs(plan, run),
         "--data.dataroot", plan["dataroot"], "--data.synth_preset", plan.get("preset", "bench"),
         "--seed_everything", str(seed), "--trainer.default_root_dir", str(run_dir),
         "--trainer.logger.init_args.save_dir", str(run_dir), "--trainer.logger.init_args.name", "tb",
@@ -90,7 +91,61 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
         "val_curve": val_curves(log_dir),
         "commit": commit,
     }
+    if plan.get("test_world"):
+        t1 = time.time()
+        result["test_world"] = test_on_world(plan, run, result, run_dir, extra)
+        result["sim"] = sim_on_world(plan, result["ckpt"], run_dir / "sim")
+        result["eval_seconds"] = round(time.time() - t1, 1)
     return result
+
+
+def _test_world_data(plan: dict) -> list[str]:
+    """``coirl test`` data options of the plan's test world: a second synthetic world (the plan's
+    preset with another seed, created when missing), its split ``split`` (default all scenes)."""
+    tw = plan["test_world"]
+    return ["--data.dataroot", tw["dataroot"], "--data.synthesize", "true", "--data.synth_preset",
+            plan.get("preset", "bench"), "--data.synth_seed", str(tw.get("seed", 1)), "--data.test_split",
+            tw.get("split", "all")]
+
+
+def test_on_world(plan: dict, run: dict, res: dict, run_dir: Path, extra: list[str]) -> dict:
+    """Open loop on the plan's test world (never used for a choice): the test table's summary."""
+    out = run_dir / "test_world.json"
+    _test_checkpoint(plan, run, res["ckpt"], out, [*_test_world_data(plan), *_test_extra(extra)])
+    return json.loads(out.read_text())["summary"]
+
+
+def _test_extra(extra: list[str]) -> list[str]:
+    """The plan's extra options that still apply to a test run (the trainer's test limits)."""
+    keep, out = ("--trainer.limit_test_batches",), []
+    for i, a in enumerate(extra[:-1]):
+        if a in keep:
+            out += [a, extra[i + 1]]
+    return out
+
+
+def _test_checkpoint(plan: dict, run: dict, ckpt: str, out_json: Path, data_args: list[str]) -> None:
+    """``coirl test`` of a run's checkpoint with the row's configs and args, then ``data_args``."""
+    from coirl.config import expand_configs
+    from coirl.lightning_cli import lightning_main
+
+    args = ["test", *_row_configs(plan, run), *run.get("args", []), *data_args, "--ckpt_path", ckpt,
+            "--model.test_output", str(out_json), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(out_json.parent)]
+    lightning_main(expand_configs(args))
+
+
+def sim_on_world(plan: dict, ckpt: str | None, out: Path, planner: str = "model") -> dict:
+    """``coirl sim`` on the plan's test world (``sim.scenes``, default its validation scenes):
+    the summary (PDMS, NC, DAC, EP, TTC, comfort, collisions, at-fault collisions)."""
+    from coirl.sim.cli import sim_main
+
+    tw, sim = plan["test_world"], plan.get("sim") or {}
+    args = ["--data.dataroot", tw["dataroot"], "--scenes", str(sim.get("scenes", "val")), "--agents",
+            sim.get("agents", "log"), "--planner", planner, "--out", str(out), "--no-gif"]
+    if ckpt:
+        args += ["--ckpt_path", ckpt]
+    return sim_main(args)
 
 
 VAL_CURVE_TAGS = {"il": "val/il/L2_avg", "rl": "val/rl/L2_avg"}
@@ -154,17 +209,9 @@ def _read_json(path: Path, default):
 
 
 def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> dict:
-    from coirl.config import expand_configs
-    from coirl.lightning_cli import lightning_main
-
     test_json = out / "runs" / f"{_slug(res['name'])}-seed{res['seed']}" / f"test_{tag}.json"
-    args = ["test", "--config", res["config"]]
-    for c in plan.get("common", []):
-        args += ["--config", c]
-    args += ["--data.dataroot", plan["dataroot"], "--data.token_file", tokens, "--ckpt_path", res["ckpt"],
-             "--model.test_output", str(test_json), "--trainer.logger", "false",
-             "--trainer.default_root_dir", str(test_json.parent)]
-    lightning_main(expand_configs(args))
+    run = next(r for r in plan["runs"] if r["name"] == res["name"])
+    _test_checkpoint(plan, run, res["ckpt"], test_json, ["--data.dataroot", plan["dataroot"], "--data.token_file", tokens])
     return json.loads(test_json.read_text())["summary"]
 
 
@@ -176,22 +223,39 @@ def run_spec(plan: dict, run: dict, seed: int, extra: list[str]) -> dict[str, An
 
 
 def _finished(out_dir: Path) -> list[dict]:
-    """The (run, seed) results already in ``<out>/results.json`` (complete or partial)."""
-    path = out_dir / "results.json"
-    if not path.is_file():
-        return []
-    try:
-        return list(json.loads(path.read_text()).get("results", []))
-    except (json.JSONDecodeError, AttributeError) as err:
-        raise UserError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
+    """The (run, seed) results already in ``<out>/results.json`` and the shards' files
+    (``results.shard<I>.json``, complete or partial)."""
+    found: list[dict] = []
+    for path in [out_dir / "results.json", *sorted(out_dir.glob("results.shard*.json"))]:
+        if not path.is_file():
+            continue
+        try:
+            found += list(json.loads(path.read_text()).get("results", []))
+        except (json.JSONDecodeError, AttributeError) as err:
+            raise UserError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
+    return found
 
 
-def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bool = False) -> dict[str, Any]:
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"I/N"`` -> (I, N) with 0 <= I < N; None for None."""
+    if text is None:
+        return None
+    m = re.fullmatch(r"(\d+)/(\d+)", text)
+    if not m or not int(m.group(1)) < int(m.group(2)):
+        raise UserError(f"--shard {text!r}: expected I/N with 0 <= I < N, e.g. 0/2")
+    return int(m.group(1)), int(m.group(2))
+
+
+def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bool = False,
+             shard: tuple[int, int] | None = None) -> dict[str, Any]:
     """Run every (run, seed) of the plan; returns and writes ``<out>/results.json`` and ``results.md``.
 
     Resumable: ``results.json`` is rewritten (atomically, ``"complete": false``) after every
     (run, seed), and a (run, seed) whose :func:`run_spec` matches a result already there is
     skipped, so an interrupted plan continues where it stopped (``fresh``: run everything).
+    ``shard = (I, N)``: run only the jobs ``j`` (seed-major order) with ``j % N == I`` and write
+    them to ``results.shard<I>.json``; N processes (one thread each) share the cores, and a
+    final run without ``shard`` collects every shard's results and writes the document.
     """
     from coirl.datamodules import build_longtail
 
@@ -202,19 +266,24 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     t0 = time.time()
     done = {json.dumps(r.get("spec"), sort_keys=True): r for r in ([] if fresh else _finished(out_dir))}
     results: list[dict] = []
-    for seed in plan["seeds"]:
-        for run in plan["runs"]:
-            spec = run_spec(plan, run, seed, extra)
-            key = json.dumps(spec, sort_keys=True)
-            if key in done:
-                print(f"coirl experiments: {run['name']} seed {seed}: finished earlier, kept", flush=True)
-                results.append(done[key])
-                continue
-            res = _fit_and_test(plan, run, seed, out_dir, extra)
-            res["spec"] = spec
-            results.append(res)
-            partial = {"plan": plan, "plan_file": plan_path, "complete": False, "results": results}
-            atomic_write_text(str(out_dir / "results.json"), json.dumps(partial, indent=1))
+    target = out_dir / (f"results.shard{shard[0]}.json" if shard else "results.json")
+    jobs = [(seed, run) for seed in plan["seeds"] for run in plan["runs"]]
+    for j, (seed, run) in enumerate(jobs):
+        spec = run_spec(plan, run, seed, extra)
+        key = json.dumps(spec, sort_keys=True)
+        if key in done:
+            print(f"coirl experiments: {run['name']} seed {seed}: finished earlier, kept", flush=True)
+            results.append(done[key])
+            continue
+        if shard and j % shard[1] != shard[0]:
+            continue  # another shard's job
+        res = _fit_and_test(plan, run, seed, out_dir, extra)
+        res["spec"] = spec
+        results.append(res)
+        partial = {"plan": plan, "plan_file": plan_path, "complete": False, "results": results}
+        atomic_write_text(str(target), json.dumps(partial, indent=1))
+    if shard:
+        return {"plan": plan, "results": results, "complete": False}
     longtail_rows: list[dict] = []
     lt = plan.get("longtail")
     if lt:
@@ -227,12 +296,18 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
                     row = {"name": f"{r['name']} (long-tail {kind})", "seed": seed, "n_tokens": len(toks)}
                     row["test"] = _test_on_subset(plan, r, str(tokens), out_dir, f"longtail_{kind}") if toks else {}
                     longtail_rows.append(row)
+    baselines = {}
+    if plan.get("test_world"):  # the closed-loop baselines on the test world, once per plan
+        before = json.loads((out_dir / "results.json").read_text()) if (out_dir / "results.json").is_file() else {}
+        baselines = before.get("test_world_baselines") or {
+            name: sim_on_world(plan, None, out_dir / "runs" / f"sim-{name}", name) for name in ("cv", "expert")}
     doc = {
         "plan": plan, "plan_file": plan_path, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "command": "coirl experiments " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiments"] else
         f"coirl experiments --plan {plan_path} --out {out}", "seconds": round(time.time() - t0, 1),
         "run_seconds": round(sum(r.get("seconds", 0.0) for r in results), 1), "complete": True,
         "results": results, "longtail": longtail_rows, "machine": machine(), "commit": code_commit(),
+        "test_world_baselines": baselines,
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)
@@ -270,6 +345,8 @@ def experiments_main(argv: list[str]) -> None:
     ap.add_argument("--out", default="docs")
     ap.add_argument("--render-only", action="store_true", help="re-render results.md from <out>/results.json")
     ap.add_argument("--fresh", action="store_true", help="run every (run, seed), ignoring results already in <out>")
+    ap.add_argument("--shard", default=None, help="I/N: run every N-th job from the I-th (N processes share the "
+                                                  "cores); a last run without --shard writes the document")
     ap.add_argument("extra", nargs="*", help="extra coirl fit arguments for every run (after --)")
     args = ap.parse_args(argv)
     if args.render_only:
@@ -278,5 +355,6 @@ def experiments_main(argv: list[str]) -> None:
         return
     if not args.plan:
         ap.error("--plan is required (or --render-only)")
-    doc = run_plan(args.plan, args.out, args.extra, fresh=args.fresh)
-    print(f"{len(doc['results'])} runs; results in {Path(args.out) / 'results.md'}")
+    doc = run_plan(args.plan, args.out, args.extra, fresh=args.fresh, shard=parse_shard(args.shard))
+    where = f"results.shard{args.shard.split('/')[0]}.json" if args.shard else "results.md"
+    print(f"{len(doc['results'])} runs; results in {Path(args.out) / where}")

@@ -60,12 +60,14 @@ class CoIRLModule(pl.LightningModule):
         backbone_drop_path: float = 0.2, imitation_norm: str = "valid",
         # planning (paper s.3.1-3.3): masks, sigma bounds, inputs
         n_steps: int = 6, n_modes: int = 3, il_mask: str = "none", rl_mask: str = "inverse",
-        sigma_min: float = 0.2, sigma_max: float = 5.0, plan_anchor: str = "none", prev_frame_loss: bool = True,
+        sigma_min: float = 0.2, sigma_max: float = 5.0, sigma_bound: str = "clamp", plan_anchor: str = "none",
+        prev_frame_loss: bool = True,
         ego_status: str = "none", motion: str = "none",
         # integration and RL (paper s.3.3-3.4, appendix)
         strategy: str = "decoupled", rl_start_step: int = 0, rl_init_from_il: bool = False,
         rl_method: str = "adcgs", sampling: str = "step_aware", pg_estimator: str = "score_function",
-        group_size: int = 32, alpha: float = 0.2, wm_state_grad: bool = True, gamma: float = 0.5,
+        group_size: int = 32, alpha: float = 0.2, wm_state_grad: bool = True, wm_on_rl: bool = False,
+        critic_on_imagined: bool = False, gamma: float = 0.5,
         beta: float = 0.005, rl_weight: float = 1.0, critic_weight: float = 1.0, ppo_clip: float = 0.2,
         cql_alpha: float = 1.0, reward: RewardConfig = RewardConfig(), pggs_form: str = "paper",
         # optimisation (LAW: AdamW 5e-5, backbone x0.1, 500 warm-up iterations, cosine, clip 35)
@@ -98,7 +100,7 @@ class CoIRLModule(pl.LightningModule):
             depth_start=depth_start, decoder=query_decoder, backbone_dropout=backbone_dropout,
             backbone_drop_path=backbone_drop_path,
             num_past_frames=num_past_frames, temporal_fusion=temporal_fusion, n_steps=n_steps, n_modes=n_modes,
-            sigma_min=sigma_min, sigma_max=sigma_max, ego_status=ego_status, motion=motion)
+            sigma_min=sigma_min, sigma_max=sigma_max, sigma_bound=sigma_bound, ego_status=ego_status, motion=motion)
         if rl_init_from_il and {"il", "rl"} <= set(st.actors):
             self.planner.copy_il_into_rl()
         self._build_rl_nets()

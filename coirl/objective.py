@@ -4,7 +4,7 @@
     L_RL = rl_weight L_act + critic_weight L_cri + rl_weight beta L_bc  (+ L_bc on frame T-3)
 
 The total of one iteration is the sum of the active parts (:func:`training_objective`), in the
-fixed order ``imi, wm, imi_prev, act, cri, bc, bc_prev``. One function per RL method builds
+fixed order ``imi, wm, imi_prev, wm_rl, act, cri, bc, bc_prev`` (``wm_rl``: ``wm_on_rl``, ours). One function per RL method builds
 L_act and L_cri (:data:`RL_METHODS`: ``adcgs``, ``pggs``, ``ppo_lite``, ``cql``).
 
 Frame T-3 (paper s.3.1, LAW's 1.5 s world-model horizon) is perceived once per iteration
@@ -33,8 +33,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from coirl.config import UserError
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
+from coirl.rl import instruments
 from coirl.rl import losses as L
 from coirl.rl.sampling import LOG_PROBS, gaussian_log_prob, naive_sample, step_aware_sample
 from coirl.strategy import Strategy
@@ -60,7 +62,8 @@ class Rollout:
     ``actions [B, K, G, n, 2]`` (detached), ``logp [B, K, G]`` (sum_t log pi_t under the current
     policy; ``logp_steps [B, K, G, n]`` per step), ``logp_old`` (under the behaviour policy,
     PPO-lite) or None, ``rewards [B, K, G, n]`` and ``returns [B, K, G]`` (their sum),
-    ``state [B, N_t, D]`` (the RL actor's detached tokens).
+    ``state [B, N_t, D]`` (the RL actor's detached tokens), ``imagined [B, N_t, D]`` (the world
+    model's prediction of ``state`` from the actor's frame T-3, ``critic_on_imagined``) or None.
     """
 
     actions: Tensor
@@ -70,6 +73,7 @@ class Rollout:
     rewards: Tensor
     returns: Tensor
     state: Tensor
+    imagined: Tensor | None = None
 
 
 # ------------------------------------------------------------------------------------- IL side
@@ -103,6 +107,9 @@ def il_objective(world_model: nn.Module, batch: dict, cur: dict, prev: dict, hp:
 def dreaming_critic(nets: Nets, ro: Rollout, hp: Mapping) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
     """A_cri = z-score_G(R + gamma V_ref(WM(s, tau_g)) - V(s)) and L_cri = (V(s) - target)^2 (paper s.3.3).
 
+    With ``critic_on_imagined`` (ours, issue 24) the critic also learns the same target on the
+    imagined version of s: ``WM(s_{T-3}, tau_{T-3})`` of the RL actor's logged transition
+    (``ro.imagined``), so that V_ref is trained on the kind of state it scores in the advantage.
     Returns (advantage ``[B, K, G]``, critic_weight x L_cri, diagnostics). Reads ``gamma``,
     ``critic_weight``, ``pg_estimator`` (``release``: unbiased std).
     """
@@ -114,7 +121,11 @@ def dreaming_critic(nets: Nets, ro: Rollout, hp: Mapping) -> tuple[Tensor, Tenso
         v_next = nets.reference_critic(s_next)  # [B, K, G]
     a = adv_fns.adcgs(ro.returns, v_s.detach(), v_next, hp["gamma"], unbiased=hp["pg_estimator"] == "release")
     cri = hp["critic_weight"] * L.critic_loss(v_s, a["target"])
-    return a["advantage"], cri, {"v_s": v_s.mean(), "v_ref_next": v_next.mean()}
+    if ro.imagined is not None:
+        cri = cri + hp["critic_weight"] * L.critic_loss(nets.critic(ro.imagined), a["target"])
+    diag = {"v_s": v_s.mean(), "v_ref_next": v_next.mean(),
+            **instruments.critic_signal(ro.returns, v_next, hp["gamma"], a["advantage"].detach())}
+    return a["advantage"], cri, diag
 
 
 RLTerms = tuple[dict[str, Tensor], dict[str, Tensor], Tensor]  # ({act, cri}, diagnostics, advantage)
@@ -210,7 +221,10 @@ def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: 
         "reward_group_spread": returns.std(-1, unbiased=False).mean(),
         **{f"reward_{k}": v.mean() for k, v in terms.items() if k != "reward"},
         **{f"sigma_step{i + 1}": sigma[:, i].mean() for i in range(n)},
+        **instruments.sigma_floor(sigma.detach(), hp["sigma_min"]),
     }
+    if "collision" in terms:
+        diag.update(instruments.collision_signal(terms["collision"].reshape(B, K, G, n)))
     return Rollout(actions, logp, logp_steps, logp_old, rewards, returns, cur["tokens"].detach()), rewards, diag
 
 
@@ -220,14 +234,19 @@ def rl_objective(planner: nn.Module, nets: Nets, batch: dict, cur: dict, prev: d
     actor's output ``cur`` (and, with ``prev``, beta L_bc on frame T-3).
 
     Returns (the weighted parts ``act``, ``cri``, ``bc``, ``bc_prev``; diagnostics). Reads
-    ``rl_method``, ``rl_weight``, ``beta``, ``pg_estimator`` and what :func:`rollout` and the
-    method read.
+    ``rl_method``, ``rl_weight``, ``beta``, ``pg_estimator``, ``prev_frame_loss``,
+    ``critic_on_imagined`` and what :func:`rollout` and the method read.
     """
     ro, _, diag = rollout(planner, nets, batch, cur, reward_cfg, hp)
+    if hp["critic_on_imagined"]:
+        if prev is None:
+            raise UserError("model.critic_on_imagined needs the RL actor's frame T-3: model.prev_frame_loss true")
+        with torch.no_grad():
+            ro.imagined = nets.world_model(prev["tokens"].detach(), prev["mu"].detach())
     log_prob = LOG_PROBS[hp["pg_estimator"]]
     bc = L.bc_nll(cur["mu"], cur["sigma"], batch["ego_fut_trajs"], batch["ego_fut_masks"], log_prob)
     bc_prev = (L.bc_nll(prev["mu"], prev["sigma"], batch["ego_fut_trajs_prev"], batch["ego_fut_masks_prev"], log_prob)
-               if prev is not None else None)
+               if prev is not None and hp["prev_frame_loss"] else None)
     terms, method_diag, advantage = RL_METHODS[hp["rl_method"]](nets, ro, batch, reward_cfg, hp)
     diag.update(method_diag)
     diag["advantage_abs"] = advantage.abs().mean()
@@ -253,18 +272,26 @@ def training_objective(planner: nn.Module, nets: Nets, strategy: Strategy, batch
     outs = planner.perceive_all(batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"),
                                 batch.get("ego_his_trajs"))
     wm_owner = strategy.wm_owner(il_on)
-    rl_prev = strategy.rl if rl_on and hp["prev_frame_loss"] else None
+    rl_prev = strategy.rl if rl_on and (hp["prev_frame_loss"] or hp["critic_on_imagined"]) else None
+    wm_rl = hp["wm_on_rl"] and rl_on and wm_owner is not None and strategy.rl != wm_owner
     prev = planner.perceive_all(batch["img_prev"], batch["lidar2img_prev"], batch["ego_fut_cmd_prev"],
                                 batch.get("img_prev_past"), batch.get("ego_his_trajs_prev"),
-                                actors=sorted({n for n in (wm_owner, rl_prev) if n is not None}))
+                                actors=sorted({n for n in (wm_owner, rl_prev, strategy.rl if wm_rl else None)
+                                               if n is not None}))
     parts: dict[str, Tensor] = {}
     diag: dict[str, Tensor] = {}
     if il_on:
         parts.update(il_objective(nets.world_model, batch, outs[strategy.il], prev[strategy.il], hp))
     elif wm_owner is not None:
         parts["wm"] = hp["alpha"] * wm_loss(nets.world_model, outs[wm_owner], prev[wm_owner], hp["wm_state_grad"])
+    if wm_rl:  # ours (issue 24): the world model also learns the RL actor's tokens, where imagination queries it;
+        # the RL actor's tokens and plan enter detached: this term trains the world model only
+        rl_prev_detached = {"tokens": prev[strategy.rl]["tokens"].detach(), "mu": prev[strategy.rl]["mu"].detach()}
+        parts["wm_rl"] = hp["alpha"] * wm_loss(nets.world_model, outs[strategy.rl], rl_prev_detached, state_grad=False)
     if rl_on:
         rl_parts, diag = rl_objective(planner, nets, batch, outs[strategy.rl], prev.get(rl_prev) if rl_prev else None,
                                       reward_cfg, hp)
         parts.update(rl_parts)
+    for name in prev:  # the world model's one-step error on each actor's own logged transition
+        diag[f"wm_error_{name}"] = instruments.world_model_error(nets.world_model, prev[name], outs[name])
     return parts, diag, outs

@@ -249,7 +249,7 @@ def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
     assert comp.comparisons == 0 and comp.acc == {"il": 0.0, "rl": 0.0} and m.modes == []
     trainer.global_step = 50
     comp.on_train_batch_end(trainer, m, {"plans": {"il": bad, "rl": train_batch["ego_fut_trajs"]}}, train_batch, 0)
-    assert m.modes == [False] * 4 and m.training  # eval while scoring, train mode restored
+    assert m.modes == [False] * 8 and m.training  # eval while scoring (before and after the merge), train mode restored
     expect = {}
     for name, shift in (("il", 0.0), ("rl", 1.0)):
         tot = 0.0
@@ -265,6 +265,9 @@ def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
     assert comp.wins == {"il": 1, "rl": 0}
     for k, v in m.actors["il"].state_dict().items():  # the winner is untouched
         assert torch.equal(v, before["il"][k]), k
+    # the exchange's effect is measured on the same held-out scenes (the fake planner plans from the
+    # batch, not the weights, so here the scores after equal the scores before)
+    assert last["score_il_after"] == pytest.approx(expect["il"]) and last["exchanged"]
 
 
 def test_competition_holdout_needs_holdout_scenes():

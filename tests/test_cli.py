@@ -139,3 +139,17 @@ def test_data_longtail_command(tmp_path, capsys):
               "--kind", kind, "--out", str(out)])
         assert out.read_text().split() == expected
     assert "1 tokens written" in capsys.readouterr().out
+
+
+def test_a_base_already_read_is_not_read_again():
+    """--config ROW --config PRESET applies the preset's own keys on top of the row: the preset's
+    base (coirl.yaml, already in the row's chain) does not undo the row."""
+    from tests.conftest import composed_config
+
+    cfg = composed_config("configs/ablations/coirl_wo_wm.yaml", "configs/coirl_release.yaml")["model"]
+    assert (cfg["rl_method"], cfg["pggs_form"], cfg["pg_estimator"], cfg["optimizer"]) == ("pggs", "release", "release",
+                                                                                          "single")
+    chain = expand_configs(["fit", "--config", str(REPO / "configs/ablations/coirl_wo_wm.yaml"),
+                            "--config", str(REPO / "configs/coirl_release.yaml")])
+    files = [Path(c).resolve() for c in chain[2::2]]
+    assert len(files) == len(set(files)) == 6 and files[-1].name == "coirl_release.yaml"

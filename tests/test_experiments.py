@@ -94,7 +94,11 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
         assert any(ln.startswith(f"- {a['question']} (IL actors, {a['full']} vs {a['ablated']})") for ln in lines)
     for base, rows in (doc["plan"].get("baselines") or {}).items():
         assert all(any(ln.startswith(f"- {n} IL actor vs {base}:") for ln in lines) for n in rows)
+    assert any(r["n_tokens"] > 0 for r in doc["longtail"])
     for r in doc["longtail"]:
+        if not r["test"]:  # an empty subset (no collision at 3 s of either model, say): no row
+            assert r["n_tokens"] == 0
+            continue
         cells = row(f"{r['name']}: IL actor")
         assert cells[3] == agg([x["test"]["il"]["L2_avg"] for x in doc["longtail"] if x["name"] == r["name"]])
 

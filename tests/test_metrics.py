@@ -258,3 +258,18 @@ def test_bad_inputs():
     del batch["agent_eval_mask"]
     with pytest.raises(KeyError, match="agent_eval_mask"):
         planning_errors(torch.zeros(1, 6, 2), batch)
+
+
+def test_step_pair_metrics_split_the_horizon():
+    """L2 and Col per step pair (1-2, 3-4, 5-6): the per-step means averaged two by two."""
+    from coirl.metrics import PlanningMetrics
+
+    m = PlanningMetrics(prefix="x/")
+    l2 = torch.tensor([[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [0.3, 0.4, 0.5, 0.6, 0.7, 0.8]])
+    col = torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    err = {"l2": l2, "col": col, "valid": torch.tensor([True, True])}
+    m.update(torch.zeros(2, 6, 2), {}, errors=err)
+    out = m.compute()
+    assert out["x/L2_steps12"].item() == pytest.approx(0.25) and out["x/L2_steps56"].item() == pytest.approx(0.65)
+    assert out["x/Col_steps12"].item() == 0.0 and out["x/Col_steps34"].item() == pytest.approx(25.0)
+    assert out["x/Col_steps56"].item() == pytest.approx(75.0)

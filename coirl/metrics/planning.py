@@ -162,5 +162,11 @@ class PlanningMetrics(torchmetrics.Metric):
         out.update({f"{p}Col_{k}s": col[i] for i, k in enumerate(HORIZONS_S)})
         out[f"{p}Col_avg"] = col.mean()
         out[f"{p}L2xCol"] = l2.mean() * col.mean()
+        # per step pair (steps 1-2, 3-4, 5-6: 0-1 s, 1-1.5 s ... the half-horizons, not averaged
+        # from step 1): where along the horizon the errors and collisions are
+        for a in range(0, self.n_future - 1, 2):
+            pair = f"{a + 1}{a + 2}"
+            out[f"{p}L2_steps{pair}"] = (self.l2_sum[a:a + 2] / n).mean()
+            out[f"{p}Col_steps{pair}"] = 100.0 * (self.col_sum[a:a + 2] / n).mean()
         out[f"{p}count"] = self.count.clone()
         return out

@@ -9,7 +9,10 @@ gets a gradient (plain DDP). :meth:`Actor.set_mask` builds it (fresh init) or dr
 before the optimisers exist (the ``CausalMask`` callback does so in ``setup``).
 Section 3.3, stochastic head (the release's ``waypoint_cov_head`` with
 ``simple_gaussian``): an MLP ``D -> D -> D -> n_modes`` on each waypoint feature, one sigma per step
-per mode, ``softplus(x).clamp(sigma_min, sigma_max)``; the command picks the mode, like the mean.
+per mode, ``softplus(x).clamp(sigma_min, sigma_max)`` (``sigma_bound="clamp"``, the release: no
+gradient below the floor, so a sigma pushed under it stays there) or ``sigma_min + softplus(x)``
+clamped at ``sigma_max`` (``"offset"``: the floor is approached, never crossed, with a gradient);
+the command picks the mode, like the mean.
 Only an actor that an RL loss reads has it (``stochastic=True``).
 """
 
@@ -23,6 +26,7 @@ from coirl.config import UserError
 from coirl.model.perception import LatentExtractor, decode_queries, query_decoder, release_decoder
 
 MASKS: tuple[str, ...] = ("none", "ar", "inverse")
+SIGMA_BOUNDS: tuple[str, ...] = ("clamp", "offset")
 
 
 def waypoint_mask(kind: str, n: int) -> Tensor | None:
@@ -99,6 +103,7 @@ class Actor(nn.Module):
         stochastic: bool = True,
         ego_status_dims: int = 0,
         decoder: str = "detr",
+        sigma_bound: str = "clamp",
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -107,8 +112,11 @@ class Actor(nn.Module):
         self.n_modes = n_modes
         self.embed_dims = embed_dims
         self.num_heads = num_heads
+        if sigma_bound not in SIGMA_BOUNDS:
+            raise UserError(f"model.sigma_bound={sigma_bound!r} is not one of {', '.join(SIGMA_BOUNDS)}")
         self.sigma_min = sigma_min
         self.sigma_max = sigma_max
+        self.sigma_bound = sigma_bound
         latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout, decoder=decoder)
         latent_kwargs.update(latent or {})
         if latent_kwargs["embed_dims"] != embed_dims:
@@ -189,7 +197,8 @@ class Actor(nn.Module):
         out = {"mu": modes[rows, idx], "modes": modes, "wp": wp}  # mu [B, n, 2]
         if self.stochastic_head is not None:
             raw = self.stochastic_head(wp)[rows, :, idx]  # [B, n, M] -> the commanded mode's [B, n]
-            out["sigma"] = F.softplus(raw).clamp(self.sigma_min, self.sigma_max)
+            out["sigma"] = (F.softplus(raw).clamp(self.sigma_min, self.sigma_max) if self.sigma_bound == "clamp"
+                            else (self.sigma_min + F.softplus(raw)).clamp(max=self.sigma_max))
         return out
 
     def plan_from_waypoints(self, wp: Tensor, cmd: Tensor) -> dict[str, Tensor]:

@@ -55,7 +55,7 @@ class Planner(nn.Module):
         # each actor's latent extractor, decoders and heads
         num_heads: int = 8, ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6,
         depth_bins: int = 64, depth_range: float = 61.2, depth_start: float = 1.0, decoder: str = "detr",
-        n_steps: int = 6, n_modes: int = 3, sigma_min: float = 0.2, sigma_max: float = 5.0,
+        n_steps: int = 6, n_modes: int = 3, sigma_min: float = 0.2, sigma_max: float = 5.0, sigma_bound: str = "clamp",
         # inputs beyond frame T
         num_past_frames: int = 0, temporal_fusion: str = "early", ego_status: str = "none", motion: str = "none",
     ) -> None:
@@ -89,7 +89,7 @@ class Planner(nn.Module):
             name: Actor(embed_dims=embed_dims, n_steps=n_steps, n_modes=n_modes, mask=mask, num_heads=num_heads,
                         ffn_dims=ffn_dims, dropout=dropout, sigma_min=sigma_min, sigma_max=sigma_max, latent=latent,
                         stochastic=name in stochastic, ego_status_dims=EGO_STATUS[ego_status] + motion_dims,
-                        decoder=decoder)
+                        decoder=decoder, sigma_bound=sigma_bound)
             for name, mask in sorted(actors.items())
         })
         self.temporal = (nn.Linear(embed_dims * (num_past_frames + 1), embed_dims)

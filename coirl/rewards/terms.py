@@ -34,6 +34,12 @@ with every factor optional (:class:`RewardConfig`).
 - range_t: the release's ``in_range``: 0 for the whole trajectory if any of its
   first ``range_steps`` waypoints leaves |x| <= range_x, |y| <= range_y.
 
+How the collision term enters (``collision_mode``): ``"multiply"`` (the paper, eq. 3.3: r_t =
+r_col x r_imi x ...): a collision zeroes the step's reward, so it costs what the imitation factor
+is worth there, which fades with the horizon (a collision at step 5-6, where the position error
+is metres, costs ~0.01); ``"penalty"``: r_t = r_imi x ... - ``collision_penalty`` x [collision]:
+a collision costs the same at every step.
+
 The individual terms are returned unmasked; only ``'reward'`` carries the mask.
 """
 
@@ -45,6 +51,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from coirl.config import UserError
 from coirl.geometry import (COLLISION_AGENTS, EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, box_sample_points,
                             boxes_overlap, ego_boxes_from_plan, points_in_bev)
 
@@ -60,6 +67,8 @@ class RewardConfig:
     collision: bool = True
     collision_box: str = "oriented"  # "oriented" (planned heading), "metric" (unrotated, yaw = pi/2), "raster" (ST-P3)
     collision_needs_fut_valid: bool = False  # the release: no collision check where fut_valid_flag is False
+    collision_mode: str = "multiply"  # "multiply" (paper) or "penalty" (additive, the same cost at every step)
+    collision_penalty: float = 1.0  # the penalty of a collided step with collision_mode "penalty"
     collision_agents: str = "metric"  # "metric" (release), "vehicle_human" (no range / points filter), "all" (+ barriers, cones)
     map: bool = True
     map_samples: int = 3  # points per box edge, corners included; plus the centre
@@ -81,15 +90,16 @@ class RewardConfig:
             "collision_box": (self.collision_box, ("oriented", "metric", "raster")),
             "collision_agents": (self.collision_agents, COLLISION_AGENTS),
             "map_reduce": (self.map_reduce, ("fraction", "all")),
+            "collision_mode": (self.collision_mode, ("multiply", "penalty")),
             "backend": (self.backend, ("torch", "fcl")),
         }
         for name, (value, allowed) in checks.items():
             if value not in allowed:
-                raise ValueError(f"RewardConfig.{name} must be one of {allowed}, got {value!r}")
+                raise UserError(f"model.reward.{name} must be one of {allowed}, got {value!r}")
         if self.map_samples < 2:
-            raise ValueError(f"RewardConfig.map_samples must be >= 2 (corners included), got {self.map_samples}")
+            raise UserError(f"model.reward.map_samples must be >= 2 (corners included), got {self.map_samples}")
         if self.range_steps < 1:
-            raise ValueError(f"RewardConfig.range_steps must be >= 1, got {self.range_steps}")
+            raise UserError(f"model.reward.range_steps must be >= 1, got {self.range_steps}")
 
 
 def _require(batch: dict, keys: tuple[str, ...], where: str) -> None:
@@ -253,6 +263,9 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
         terms["range"] = inside.all(dim=-1, keepdim=True).to(traj.dtype).expand_as(pos[..., 0])
 
     reward = mask[:, None].expand_as(pos[..., 0]).clone()
-    for value in terms.values():
-        reward = reward * value
+    for name, value in terms.items():
+        if not (name == "collision" and cfg.collision_mode == "penalty"):
+            reward = reward * value
+    if "collision" in terms and cfg.collision_mode == "penalty":
+        reward = reward - cfg.collision_penalty * (1.0 - terms["collision"]) * mask[:, None]
     return {"reward": reward, **terms}

@@ -1,0 +1,142 @@
+"""The RL side's instruments and switches (issue 24): what reaches the actor, measured on tiny
+batches, and each switch changing what it claims."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from coirl.rewards import RewardConfig, compute_rewards
+from coirl.rl import instruments
+from coirl.rl.advantages import group_zscore
+from tests.batch_factory import make_batch
+from tests.test_fidelity import _colliding_batch
+from tests.test_module import tiny_module
+
+
+def test_critic_signal_measures_what_the_z_score_keeps():
+    returns = torch.tensor([[[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0]]])  # [B=1, K=2, G=4]
+    v_next = torch.tensor([[[5.0, 5.0, 5.0, 5.0], [0.0, 2.0, 0.0, 2.0]]])
+    out = instruments.critic_signal(returns, v_next, 0.5, group_zscore(returns))
+    assert out["vref_std_step1"].item() == 0.0 and out["vref_std_step2"].item() == pytest.approx(0.5)
+    assert out["return_std_step1"].item() == pytest.approx(torch.tensor([1.0, 2, 3, 4]).std(unbiased=False).item())
+    assert out["return_std_step2"].item() == 0.0
+    assert out["adv_corr_pggs"].item() == pytest.approx(1.0, abs=1e-5)  # the same advantage: only group 1 varies
+    anti = instruments.critic_signal(returns, v_next, 0.5, -returns)
+    assert anti["adv_corr_pggs"].item() == pytest.approx(-1.0, abs=1e-5)
+    naive = instruments.critic_signal(returns[:, :1], v_next[:, :1], 0.5, returns[:, :1])
+    assert set(naive) == {"vref_std_all", "return_std_all", "adv_corr_pggs"}
+
+
+def test_collision_signal_and_sigma_floor():
+    col = torch.ones(2, 3, 4, 6)  # [B, K, G, n]
+    col[0, 0, 1, 5] = 0.0  # group (0, 0): one of four samples collides at its last step
+    col[1, 2, :, 0] = 0.0  # group (1, 2): all collide: no signal
+    out = instruments.collision_signal(col)
+    assert [out[f"collision_signal_step{i}"].item() for i in (1, 2, 3)] == [0.5, 0.0, 0.0]
+    sigma = torch.tensor([[0.2, 0.2000001, 0.5, 1.0]])
+    assert instruments.sigma_floor(sigma, 0.2)["sigma_floor_share"].item() == 0.5
+
+
+def test_world_model_error_reads_without_drawing_random_numbers():
+    m = tiny_module(dropout=0.1).train()
+    b = make_batch()
+    cur = m.planner.perceive_all(b["img"], b["lidar2img"], b["ego_fut_cmd"])
+    prev = m.planner.perceive_all(b["img_prev"], b["lidar2img_prev"], b["ego_fut_cmd_prev"])
+    state = torch.get_rng_state()
+    err = instruments.world_model_error(m.world_model, prev["rl"], cur["rl"])
+    assert torch.equal(torch.get_rng_state(), state) and m.world_model.training
+    m.world_model.eval()
+    with torch.no_grad():
+        want = ((m.world_model(prev["rl"]["tokens"], prev["rl"]["mu"]) - cur["rl"]["tokens"]) ** 2).mean()
+    assert err.item() == pytest.approx(want.item())
+
+
+def test_the_instruments_are_in_the_iterations_diagnostics():
+    m = tiny_module()
+    torch.manual_seed(0)
+    _, diag, _ = m.losses(make_batch(), 0)
+    for key in ("vref_std_step1", "return_std_step6", "adv_corr_pggs", "collision_signal_step3",
+                "sigma_floor_share", "wm_error_il", "wm_error_rl"):
+        assert key in diag and torch.isfinite(diag[key]) or key == "adv_corr_pggs", key
+    assert 0.0 <= diag["sigma_floor_share"].item() <= 1.0 and diag["wm_error_il"].item() > 0
+
+
+def test_sigma_offset_keeps_a_gradient_at_the_floor():
+    grads = {}
+    for bound in ("clamp", "offset"):
+        m = tiny_module(sigma_bound=bound)
+        actor = m.actors["rl"]
+        with torch.no_grad():
+            actor.stochastic_head[-1].bias.fill_(-20.0)  # softplus(raw) ~ 0: far below the floor
+            actor.stochastic_head[-1].weight.zero_()
+        wp = torch.randn(2, 6, 16)
+        sigma = actor.heads(wp, torch.eye(3)[[2, 2]])["sigma"]
+        assert sigma.min().item() == pytest.approx(0.2, abs=1e-6)
+        sigma.sum().backward()
+        grads[bound] = actor.stochastic_head[-1].bias.grad.abs().sum().item()
+    assert grads["clamp"] == 0.0 and grads["offset"] > 0.0
+    with pytest.raises(ValueError, match="sigma_bound"):
+        tiny_module(sigma_bound="exp")
+
+
+def test_collision_penalty_does_not_fade_with_the_horizon():
+    b, plan = _colliding_batch()
+    b["agent_fut_boxes"][..., 1] = 12.0  # the parked car 12 m ahead: the expert (0.5 m per step) never reaches it
+    late = plan.clone()
+    late[..., :3, 1] = 0.5  # the expert's pace for 3 steps, then 3 m per step: reaches the car at step 5
+    late[..., 3:, 1] = 3.0
+    for traj in (plan, late):
+        mult = compute_rewards(traj, b, RewardConfig(map=False))
+        pen = compute_rewards(traj, b, RewardConfig(map=False, collision_mode="penalty", collision_penalty=1.0))
+        hit = mult["collision"] < 1
+        assert hit.any()
+        # multiply: a collided step's reward is 0, what the imitation factor was worth there
+        assert (mult["reward"][hit] == 0).all()
+        # penalty: imitation - 1 at every collided step, whatever the imitation factor
+        torch.testing.assert_close(pen["reward"][hit], mult["imitation"][hit] - 1.0)
+        torch.testing.assert_close(pen["reward"][~hit], mult["reward"][~hit])
+
+
+def _grads(m, loss) -> dict[str, bool]:
+    m.zero_grad(set_to_none=True)
+    loss.backward(retain_graph=True)
+    touched = lambda mod: any(p.grad is not None and p.grad.abs().sum() > 0 for p in mod.parameters())  # noqa: E731
+    return {"wm": touched(m.world_model), "rl": touched(m.actors["rl"]), "il": touched(m.actors["il"]),
+            "critic": touched(m.critic)}
+
+
+def test_world_model_on_rl_tokens_trains_the_world_model_only():
+    m = tiny_module(wm_on_rl=True)
+    parts, _, _ = m.losses(make_batch(), 0)
+    assert list(parts)[:4] == ["imi", "wm", "imi_prev", "wm_rl"] and parts["wm_rl"].item() > 0
+    assert _grads(m, parts["wm_rl"]) == {"wm": True, "rl": False, "il": False, "critic": False}
+    assert "wm_rl" not in tiny_module().losses(make_batch(), 0)[0]
+
+
+def test_critic_on_imagined_states_adds_a_critic_term():
+    b = make_batch()
+    off, on = tiny_module(), tiny_module(critic_on_imagined=True)
+    torch.manual_seed(0)
+    p_off, _, _ = off.losses(b, 0)
+    torch.manual_seed(0)
+    p_on, _, _ = on.losses(b, 0)
+    assert p_on["cri"].item() > p_off["cri"].item()  # the imagined state's error is added
+    assert _grads(on, p_on["cri"]) == {"wm": False, "rl": False, "il": False, "critic": True}
+    torch.testing.assert_close(p_on["act"], p_off["act"])  # the actor's advantage is unchanged
+
+
+def test_exchanging_the_decision_path_leaves_two_identical_planners():
+    from coirl.callbacks import Competition
+    from coirl.callbacks.competition import exchange
+
+    b = make_batch()
+    for kind, same in (("release", False), ("decision_path", True)):
+        m = tiny_module(il_mask="inverse", rl_mask="inverse").eval()
+        comp = Competition(exchange=kind)
+        comp.setup(None, m, "fit")
+        assert ("waypoint_attn" in comp.modules) == same
+        exchange(m.actors["il"], m.actors["rl"], comp.modules, "replace", 0.5)
+        with torch.no_grad():
+            plans = m.planner.plan_batch(b)
+        assert torch.equal(plans["il"], plans["rl"]) == same
