@@ -44,6 +44,14 @@ QUIET_WARNINGS: tuple[tuple[str, type[Warning], str], ...] = (
      "warning prints that library's source line and has no effect on loading"),
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning,
      "Lightning's own pytree helper uses a torch class torch deprecated; nothing the user can change"),
+    (r"Using ModelCheckpoint with manual optimization and every_n_train_steps, but no pre-optimization state "
+     r"was saved", UserWarning,
+     "Lightning 2.6's ModelCheckpoint says this at every every_n_train_steps save of a manually optimised "
+     "module (CoIRLModule steps its optimisers itself). Its 'pre-optimization state' is a hook for a module "
+     "with a `layer` submodule and a `saved_models` dict, whose older weights it loads before saving. "
+     "CoIRLModule saves after the step, as automatic optimisation does: weights, optimiser moments and "
+     "global_step of the same step, what exact resume needs (tests/test_resume.py); older weights beside "
+     "newer moments would break it"),
 )
 # Lightning's advertisements, logged at INFO on every run: not about the run.
 QUIET_LOG_PREFIXES: tuple[str, ...] = ("\N{ELECTRIC LIGHT BULB} Tip:",)

@@ -45,9 +45,15 @@ def _run(world: Path, out: Path, max_steps: int, ckpt_path: str | None = None,
 
 def test_resume_mid_epoch_is_exact(tiny_world, tmp_path):
     full, comp_full = _run(tiny_world, tmp_path / "full", max_steps=6)
-    _run(tiny_world, tmp_path / "part", max_steps=6, stop_at=3)
+    part, _ = _run(tiny_world, tmp_path / "part", max_steps=6, stop_at=3)
     ckpt = tmp_path / "part" / "step=3.ckpt"
     assert ckpt.is_file()
+    # the step-3 checkpoint holds the weights after the third optimiser step (Lightning's "AFTER
+    # optimization", coirl.lightning_cli.QUIET_WARNINGS): with step 3's moments and counters, that resumes
+    saved = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+    assert saved["global_step"] == 3
+    for k, v in part.state_dict().items():
+        assert torch.equal(saved["state_dict"][k], v), k
     resumed, comp_res = _run(tiny_world, tmp_path / "resumed", max_steps=6, ckpt_path=str(ckpt))
     full_sd, res_sd = full.state_dict(), resumed.state_dict()
     assert full_sd.keys() == res_sd.keys()
