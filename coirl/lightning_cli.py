@@ -16,6 +16,11 @@ diagnostics     :class:`coirl.callbacks.CompetitionDiagnostics`  every 10 iterat
 Linked options (set the source, never the target): ``causal_mask.il`` / ``causal_mask.rl`` ->
 ``model.il_mask`` / ``model.rl_mask`` (the actors are built with their masks), and
 ``data.num_past_frames`` -> ``model.num_past_frames`` (the model reads the frames the data loads).
+
+Without a logger (``--trainer.logger false``) ``fit`` drops the callbacks that only log
+(:data:`NEEDS_LOGGER`), and every run writes its outputs (config.yaml, checkpoints,
+test_results.json) to ``--trainer.default_root_dir``, or beside ``--ckpt_path``'s run folder, never
+silently to the current folder (:func:`output_folder`); each change is one printed note.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import os
 from typing import Optional
 
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.utilities import rank_zero_info
 
 from coirl.callbacks import CausalMask, Competition, CompetitionDiagnostics, EMACritic
 from coirl.config import UserError
@@ -103,6 +109,21 @@ class CoIRLCLI(LightningCLI):
         check_inputs(cfg)
         set_threads(cfg.get("num_threads"))
 
+    def before_instantiate_classes(self) -> None:
+        """Without a logger: drop the callbacks that need one (:func:`drop_logger_callbacks`) and
+        write the outputs to a named folder, never silently the current one (:func:`output_folder`)."""
+        cfg = self.config[self.subcommand]
+        if self.subcommand == "fit":
+            drop_logger_callbacks(cfg.trainer)
+        folder, note = output_folder(cfg.trainer, cfg.get("ckpt_path"), self.subcommand)
+        if folder is None:
+            return
+        cfg.trainer.default_root_dir = folder
+        rank_zero_info(note)
+        if not cfg.trainer.get("fast_dev_run") and self.subcommand != "fit":  # in the checkpoint's run folder:
+            # beside the fit's config.yaml, not over it
+            self.save_config_kwargs = {**self.save_config_kwargs, "config_filename": f"{self.subcommand}_config.yaml"}
+
     def after_fit(self) -> None:
         if self.config[self.subcommand].get("test_after_fit"):  # our table only, as `coirl test`
             self.trainer.test(self.model, datamodule=self.datamodule, verbose=False)
@@ -135,6 +156,76 @@ def compose(argv: list[str]) -> dict:
         (sg, sk), (tg, tk) = source.split("."), target.split(".")
         cfg[tg][tk] = cfg[sg][sk]
     return cfg
+
+
+# Lightning callbacks that raise at the start of fit when the trainer has no logger.
+NEEDS_LOGGER = ("lightning.pytorch.callbacks.LearningRateMonitor", "lightning.pytorch.callbacks.DeviceStatsMonitor")
+
+
+def has_logger(trainer) -> bool:
+    """Whether ``trainer`` (the parsed ``trainer:`` group) has a logger: ``logger: null`` (or
+    ``true``) is Lightning's default TensorBoard logger; ``false`` or ``[]`` is none."""
+    logger = trainer.get("logger")
+    return logger is None or logger is True or (logger is not False and logger != [])
+
+
+def drop_logger_callbacks(trainer) -> list[str]:
+    """Without a logger, remove from ``trainer.callbacks`` (parsed, not built: ``class_path`` and
+    ``init_args``) the callbacks of :data:`NEEDS_LOGGER` or their subclasses: they only log, and
+    would stop fit at its start. Prints one note naming them; returns their class names. Only
+    ``fit`` runs them (their hooks are training's)."""
+    callbacks = trainer.get("callbacks")
+    if has_logger(trainer) or not callbacks:
+        return []
+    callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
+    needs = tuple(import_class(path) for path in NEEDS_LOGGER)
+    dropped = [c for c in callbacks if issubclass(import_class(c.class_path), needs)]
+    if dropped:
+        trainer.callbacks = [c for c in callbacks if c not in dropped]
+        names = ", ".join(c.class_path.rpartition(".")[2] for c in dropped)
+        rank_zero_info(f"no logger: {names} dropped (it only logs; --trainer.logger to keep it)")
+    return [c.class_path for c in dropped]
+
+
+def import_class(path: str) -> type:
+    import importlib
+
+    module, _, name = path.rpartition(".")
+    return getattr(importlib.import_module(module), name)
+
+
+def output_folder(trainer, ckpt_path: str | None, subcommand: str) -> tuple[str | None, str]:
+    """Where a run without a logger writes (config.yaml, checkpoints, test_results.json, ...),
+    and the one-line note that says so; ``(None, "")`` where Lightning's own choice stands (the
+    logger's folder, or the user's ``--trainer.default_root_dir``).
+
+    Without a logger Lightning writes into ``trainer.default_root_dir``, whose default is the
+    current folder. Instead, in this order:
+
+    1. ``--trainer.default_root_dir`` when given;
+    2. under ``--trainer.fast_dev_run`` (a smoke run: Lightning swaps any logger for a dummy and
+       suppresses checkpoints), a fresh temporary folder;
+    3. with ``--ckpt_path .../RUN/checkpoints/X.ckpt``, the checkpoint's run folder ``RUN``
+       (``coirl test`` then saves its config as ``test_config.yaml`` there, beside the fit's
+       ``config.yaml``);
+    4. otherwise a :class:`UserError` naming ``--trainer.default_root_dir``.
+    """
+    fast_dev_run = trainer.get("fast_dev_run")
+    if trainer.get("default_root_dir") is not None or (has_logger(trainer) and not fast_dev_run):
+        return None, ""
+    if fast_dev_run:
+        import tempfile
+
+        folder = tempfile.mkdtemp(prefix="coirl-fast_dev_run-")
+        return folder, f"fast_dev_run: outputs go to the temporary folder {folder} (--trainer.default_root_dir to keep them)"
+    if ckpt_path and os.path.isfile(ckpt_path):
+        folder = os.path.dirname(os.path.normpath(ckpt_path))  # as given: relative stays relative
+        if os.path.basename(os.path.abspath(folder)) == "checkpoints":
+            run = os.path.dirname(folder) or "."
+            return run, f"no logger: outputs go to {run}, the checkpoint's run folder (--trainer.default_root_dir to choose)"
+    raise UserError(f"coirl {subcommand} without a logger (--trainer.logger false) writes its outputs (config.yaml, "
+                    "checkpoints, test_results.json) to --trainer.default_root_dir: name that folder, or pass a "
+                    "--ckpt_path inside a run's checkpoints/ folder to write beside it")
 
 
 def set_threads(n: int | None) -> None:
