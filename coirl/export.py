@@ -34,6 +34,9 @@ from coirl.model.planner import Planner
 from coirl.module import CoIRLModule
 
 FORMATS = ("exported_program", "onnx")
+# An ONNX file is one protobuf message, and protobuf stops at 2 GiB: planners whose weights fit
+# under this (2 GiB less 64 MiB for the graph) are written as one self-contained file.
+ONNX_INLINE_BYTES = 2**31 - 2**26
 
 
 class DeployedPlanner(nn.Module):
@@ -57,28 +60,65 @@ class DeployedPlanner(nn.Module):
 
 def export_planner(planner: DeployedPlanner, image_size: tuple[int, int], out: str | Path,
                    fmt: str = "exported_program") -> Path:
-    """Write ``planner`` (:class:`DeployedPlanner`) to ``out`` for views of ``image_size`` (W, H); returns the path."""
+    """Write ``planner`` (:class:`DeployedPlanner`) to ``out`` for views of ``image_size`` (W, H); returns the path.
+
+    Written atomically: an interrupted export leaves no half-written file under ``out``'s name.
+    ONNX is one self-contained file when the weights fit under :data:`ONNX_INLINE_BYTES`
+    (the demo model: about 2 MB); a larger model keeps its weights beside it in
+    ``<out>.data``, which the model names, so the pair works in any folder as long as they move
+    together."""
     check_choice("--format", fmt, FORMATS)
     args = example_inputs(planner, image_size, 2)
     batch = torch.export.Dim("batch", min=1, max=4096)
     shapes = ({0: batch}, tuple({0: batch} for _ in args[1:]))  # (img, *rest)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".partial" + out.suffix)
     with torch.no_grad():
         if fmt == "exported_program":
+            tmp = out.with_name(out.stem + ".partial" + out.suffix)
             program = torch.export.export(planner, args, dynamic_shapes=shapes)
             torch.export.save(program, str(tmp))
-        else:
-            try:
-                import onnx  # noqa: F401
-                import onnxscript  # noqa: F401
-            except ImportError as err:
-                raise UserError(f"--format onnx needs the onnx extra ({err.name} is missing): "
-                                 "pip install -e '.[onnx]'") from err
-            torch.onnx.export(planner, args, str(tmp), input_names=planner.inputs, output_names=["plan"],
-                              dynamic_shapes=shapes, dynamo=True)
-    tmp.replace(out)  # atomic: an interrupted export leaves no half-written file
+            tmp.replace(out)
+            return out
+        try:
+            import onnx  # noqa: F401
+            import onnxscript  # noqa: F401
+        except ImportError as err:
+            raise UserError(f"--format onnx needs the onnx extra ({err.name} is missing): "
+                             "pip install -e '.[onnx]'") from err
+        return _export_onnx(planner, args, shapes, out)
+
+
+def weight_bytes(module: nn.Module) -> int:
+    """Bytes of ``module``'s parameters and buffers (shared tensors once)."""
+    seen = {t.data_ptr(): t.numel() * t.element_size() for t in (*module.parameters(), *module.buffers())}
+    return sum(seen.values())
+
+
+def _export_onnx(planner: DeployedPlanner, args: tuple[Tensor, ...], shapes, out: Path) -> Path:
+    """ONNX into a private folder beside ``out`` under ``out``'s own name (so an external-data
+    file is named, and referenced, as ``<out>.data``), then moved into place: the data file
+    first, so the model under ``out`` never names a missing one."""
+    import shutil
+    import tempfile
+
+    inline = weight_bytes(planner) < ONNX_INLINE_BYTES
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        torch.onnx.export(planner, args, str(work / out.name), input_names=planner.inputs, output_names=["plan"],
+                          dynamic_shapes=shapes, dynamo=True, external_data=not inline, verbose=False)
+        written = sorted(p.name for p in work.iterdir())
+        expected = [out.name] if inline else [out.name, out.name + ".data"]
+        if written != expected:
+            raise RuntimeError(f"ONNX export wrote {written}, expected {expected}")
+        data = out.with_name(out.name + ".data")
+        if not inline:
+            (work / data.name).replace(data)
+        (work / out.name).replace(out)
+        if inline and data.is_file():
+            data.unlink()  # an earlier, larger model's weights: stale now
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return out
 
 

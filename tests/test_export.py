@@ -34,15 +34,24 @@ def test_exported_planner_matches_the_eager_module_at_any_batch_size(tmp_path):
         assert ref.abs().max().item() > 1e-3  # not a trivially zero plan
 
 
-def test_onnx_planner_matches_the_eager_module_in_onnxruntime(tmp_path):
-    """``--format onnx``: onnxruntime's plan equals the eager module's to 1e-4 m at batch sizes
-    other than the traced one (the optional ``onnx`` extra; skipped, with the reason, without it)."""
+def _onnxruntime():
+    """onnxruntime, with the exporter's packages (the optional ``onnx`` extra; skipped, with the
+    reason, without it)."""
     for name in ("onnx", "onnxscript"):
         pytest.importorskip(name, reason=f"{name} not installed: pip install -e '.[onnx]'")
-    ort = pytest.importorskip("onnxruntime", reason="onnxruntime not installed: pip install -e '.[onnx]'")
+    return pytest.importorskip("onnxruntime", reason="onnxruntime not installed: pip install -e '.[onnx]'")
+
+
+def test_onnx_planner_is_one_file_that_matches_the_eager_module_in_onnxruntime(tmp_path):
+    """``--format onnx``: one self-contained file (the model is far under protobuf's 2 GiB), which
+    works after a move to another folder and name; onnxruntime's plan equals the eager module's
+    to 1e-4 m at batch sizes other than the traced one."""
+    ort = _onnxruntime()
     m = tiny_module(**DEMO_LIKE).eval()
     path = export_planner(DeployedPlanner(m.planner), (96, 56), tmp_path / "planner.onnx", fmt="onnx")
-    assert path.is_file() and not (tmp_path / "planner.partial.onnx").exists()
+    assert path == tmp_path / "planner.onnx" and [p.name for p in tmp_path.iterdir()] == ["planner.onnx"]
+    (tmp_path / "elsewhere").mkdir()
+    path = path.rename(tmp_path / "elsewhere" / "moved.onnx")
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == DeployedPlanner(m.planner).inputs
     for B in (1, 3):
@@ -54,6 +63,35 @@ def test_onnx_planner_matches_the_eager_module_in_onnxruntime(tmp_path):
         assert out.shape == (B, 6, 2)
         assert abs(out - ref.numpy()).max() < 1e-4
         assert abs(ref).max().item() > 1e-3
+
+
+def test_onnx_planner_over_the_inline_limit_names_its_data_after_the_final_file(tmp_path, monkeypatch):
+    """A planner whose weights do not fit in one protobuf (here: the limit set to 0 bytes) keeps
+    them in ``<out>.data``, named in the model under that final name (not the temporary one of the
+    atomic write): the pair loads in onnxruntime after moving to another folder together."""
+    import onnx
+
+    import coirl.export
+
+    ort = _onnxruntime()
+    monkeypatch.setattr(coirl.export, "ONNX_INLINE_BYTES", 0)
+    m = tiny_module(**DEMO_LIKE).eval()
+    path = export_planner(DeployedPlanner(m.planner), (96, 56), tmp_path / "planner.onnx", fmt="onnx")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["planner.onnx", "planner.onnx.data"]
+    model = onnx.load(str(path), load_external_data=False)
+    assert {e.value for t in model.graph.initializer for e in t.external_data if e.key == "location"} == {
+        "planner.onnx.data"}
+    moved = tmp_path / "elsewhere"
+    moved.mkdir()
+    for name in ("planner.onnx", "planner.onnx.data"):
+        (tmp_path / name).rename(moved / name)
+    session = ort.InferenceSession(str(moved / "planner.onnx"), providers=["CPUExecutionProvider"])
+    b = make_batch(B=2, H=56, W=96, past=1, seed=2)
+    with torch.no_grad():
+        ref = m(b)
+    feed = {"img": b["img"], "img_past": b["img_past"], "lidar2img": b["lidar2img"], "cmd": b["ego_fut_cmd"]}
+    (out,) = session.run(None, {k: v.numpy() for k, v in feed.items()})
+    assert out.shape == (2, 6, 2) and abs(out - ref.numpy()).max() < 1e-4 and abs(ref).max().item() > 1e-3
 
 
 def test_inverse_4x4_is_linalg_inv():
