@@ -23,6 +23,7 @@ Output: the plan, per-step displacements ``[B, n, 2]`` (m, lidar frame), as ``fo
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
 import torch
@@ -68,7 +69,8 @@ def export_planner(planner: DeployedPlanner, image_size: tuple[int, int], out: s
     ``<out>.data``, which the model names, so the pair works in any folder as long as they move
     together."""
     check_choice("--format", fmt, FORMATS)
-    args = example_inputs(planner, image_size, 2)
+    device = next(planner.parameters()).device  # traced where it runs (a CUDA program keeps CUDA tensors)
+    args = tuple(a.to(device) for a in example_inputs(planner, image_size, 2))
     batch = torch.export.Dim("batch", min=1, max=4096)
     shapes = ({0: batch}, tuple({0: batch} for _ in args[1:]))  # (img, *rest)
     out = Path(out)
@@ -95,6 +97,29 @@ def weight_bytes(module: nn.Module) -> int:
     return sum(seen.values())
 
 
+@contextlib.contextmanager
+def quiet_onnx_exporter():
+    """Drop two messages of the ONNX exporter that say nothing about the user's model: onnxscript's
+    optimiser logs a warning for every Split it leaves unfolded (dozens per planner; the graph is
+    correct, tests/test_export.py checks it in onnxruntime), and torch notes that the inputs share
+    the one ``batch`` dimension, which is the intent."""
+    import logging
+    import warnings
+
+    class Drop(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            return not record.getMessage().startswith("Skipping constant folding for op")
+
+    log, drop = logging.getLogger("onnxscript.optimizer._constant_folding"), Drop()
+    log.addFilter(drop)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"# The axis name: .* will not be used", category=UserWarning)
+            yield
+    finally:
+        log.removeFilter(drop)
+
+
 def _export_onnx(planner: DeployedPlanner, args: tuple[Tensor, ...], shapes, out: Path) -> Path:
     """ONNX into a private folder beside ``out`` under ``out``'s own name (so an external-data
     file is named, and referenced, as ``<out>.data``), then moved into place: the data file
@@ -105,8 +130,9 @@ def _export_onnx(planner: DeployedPlanner, args: tuple[Tensor, ...], shapes, out
     inline = weight_bytes(planner) < ONNX_INLINE_BYTES
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
-        torch.onnx.export(planner, args, str(work / out.name), input_names=planner.inputs, output_names=["plan"],
-                          dynamic_shapes=shapes, dynamo=True, external_data=not inline, verbose=False)
+        with quiet_onnx_exporter():
+            torch.onnx.export(planner, args, str(work / out.name), input_names=planner.inputs, output_names=["plan"],
+                              dynamic_shapes=shapes, dynamo=True, external_data=not inline, verbose=False)
         written = sorted(p.name for p in work.iterdir())
         expected = [out.name] if inline else [out.name, out.name + ".data"]
         if written != expected:

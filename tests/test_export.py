@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 import torch
 
@@ -42,13 +44,16 @@ def _onnxruntime():
     return pytest.importorskip("onnxruntime", reason="onnxruntime not installed: pip install -e '.[onnx]'")
 
 
-def test_onnx_planner_is_one_file_that_matches_the_eager_module_in_onnxruntime(tmp_path):
+def test_onnx_planner_is_one_file_that_matches_the_eager_module_in_onnxruntime(tmp_path, caplog):
     """``--format onnx``: one self-contained file (the model is far under protobuf's 2 GiB), which
     works after a move to another folder and name; onnxruntime's plan equals the eager module's
-    to 1e-4 m at batch sizes other than the traced one."""
+    to 1e-4 m at batch sizes other than the traced one. The exporter logs no warnings (it logged
+    one per unfolded Split: export.quiet_onnx_exporter)."""
     ort = _onnxruntime()
     m = tiny_module(**DEMO_LIKE).eval()
+    caplog.set_level(logging.INFO)
     path = export_planner(DeployedPlanner(m.planner), (96, 56), tmp_path / "planner.onnx", fmt="onnx")
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
     assert path == tmp_path / "planner.onnx" and [p.name for p in tmp_path.iterdir()] == ["planner.onnx"]
     (tmp_path / "elsewhere").mkdir()
     path = path.rename(tmp_path / "elsewhere" / "moved.onnx")
