@@ -150,6 +150,7 @@ class Setting:
     model: tuple = ()
     foreach: bool | None = None
     motion: tuple | None = None
+    precision: str = "32-true"  # or "bf16-mixed": the forward under torch.autocast(bfloat16)
 
 
 def demo_settings(data: dict, compile_: bool, crop_height: int = 80) -> list[Setting]:
@@ -180,34 +181,55 @@ def demo_settings(data: dict, compile_: bool, crop_height: int = 80) -> list[Set
 
 class PartTimer:
     """CPU time (``time.process_time``, all threads of the process) of named submodules'
-    forwards, summed over one step; on CUDA, wall time after a synchronise.
+    forwards, summed over one step; on CUDA, wall time between synchronises.
 
-    ``parts``: name -> list of modules; every call of a module adds to its part.
+    ``parts``: name -> list of modules; every call of a module adds to its part, or to the part
+    ``route(name, args)`` names (to split one module's calls by their inputs). ``functions``:
+    name -> (owner, attribute) of plain functions timed as parts too (patched until :meth:`remove`).
     """
 
-    def __init__(self, parts: dict[str, list[torch.nn.Module]]) -> None:
+    def __init__(self, parts: dict[str, list[torch.nn.Module]], route=None,
+                 functions: dict[str, tuple[object, str]] | None = None) -> None:
         self.clock = time.perf_counter if DEVICE.type == "cuda" else time.process_time
-        self.total: dict[str, float] = {k: 0.0 for k in parts}
-        self._start: dict[int, float] = {}
+        self.total: dict[str, float] = {k: 0.0 for k in (*parts, *(functions or {}))}
+        self._start: dict[int, tuple[str, float]] = {}
         self._handles = []
+        self._patched: list[tuple[object, str, object]] = []
         for name, mods in parts.items():
             for mod in mods:
-                self._handles.append(mod.register_forward_pre_hook(self._pre))
-                self._handles.append(mod.register_forward_hook(self._post(name)))
+                self._handles.append(mod.register_forward_pre_hook(self._pre(name, route)))
+                self._handles.append(mod.register_forward_hook(self._post))
+        for name, (owner, attr) in (functions or {}).items():
+            self._patched.append((owner, attr, getattr(owner, attr)))
+            setattr(owner, attr, self._timed(name, getattr(owner, attr)))
 
-    def _pre(self, mod, args) -> None:
-        sync()
-        self._start[id(mod)] = self.clock()
-
-    def _post(self, name: str):
-        def hook(mod, args, out) -> None:
+    def _pre(self, name: str, route):
+        def hook(mod, args) -> None:
             sync()
-            self.total[name] += self.clock() - self._start.pop(id(mod))
+            self._start[id(mod)] = (route(name, args) if route else name, self.clock())
         return hook
+
+    def _post(self, mod, args, out) -> None:
+        sync()
+        name, t0 = self._start.pop(id(mod))
+        self.total[name] = self.total.get(name, 0.0) + self.clock() - t0
+
+    def _timed(self, name: str, fn):
+        def timed(*args, **kwargs):
+            sync()
+            t0 = self.clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                sync()
+                self.total[name] += self.clock() - t0
+        return timed
 
     def remove(self) -> None:
         for h in self._handles:
             h.remove()
+        for owner, attr, fn in reversed(self._patched):
+            setattr(owner, attr, fn)
 
 
 def model_parts(m: CoIRLModule) -> dict[str, list[torch.nn.Module]]:
@@ -255,13 +277,16 @@ class DemoRun:
         self.clip = self.m.hparams.grad_clip
 
     def step(self, clock=time.perf_counter) -> dict[str, float]:
-        """One training step (forward, backward, clip, optimiser steps): seconds of each phase by
-        ``clock``, and ``cpu``: CPU seconds of the process (all its threads) over the step."""
+        """One training step (forward, under autocast for ``bf16-mixed``; backward, clip,
+        optimiser steps): seconds of each phase by ``clock``, and ``cpu``: CPU seconds of the
+        process (all its threads) over the step."""
+        bf16 = self.s.precision == "bf16-mixed"
         with threads(self.s.threads):
             c0 = time.process_time()
             t0 = clock()
-            parts, _, _ = self.m.losses(self.batch, step=10**6)  # every loss on
-            total = sum(parts.values())
+            with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=bf16):
+                parts, _, _ = self.m.losses(self.batch, step=10**6)  # every loss on
+                total = sum(parts.values())
             sync()
             t1 = clock()
             for o in self.opts:
@@ -280,16 +305,18 @@ class DemoRun:
             cpu = time.process_time() - c0
         return {"forward": t1 - t0, "backward": t2 - t1, "optimiser": t3 - t2, "step": t3 - t0, "cpu": cpu}
 
-    def profile(self) -> dict[str, float]:
-        """CPU seconds per part of one step (:class:`PartTimer`): the hooked modules' forwards,
-        the rest of the forward (planning heads, sampling, rewards, losses), backward, optimiser."""
-        timer = PartTimer(model_parts(self.m))
+    def profile(self, parts: dict | None = None, route=None, functions: dict | None = None,
+                rest: str = "rest of forward (RL sampling, rewards, heads, losses)") -> dict[str, float]:
+        """Seconds per part of one step (:class:`PartTimer`, CPU seconds on CPU): the hooked
+        modules' forwards (``parts``, default :func:`model_parts`; ``route`` and ``functions`` as
+        the timer's), the rest of the forward, backward, optimiser."""
+        timer = PartTimer(parts if parts is not None else model_parts(self.m), route=route, functions=functions)
         try:
             t = self.step(clock=timer.clock)
         finally:
             timer.remove()
         prof = dict(timer.total)
-        prof["rest of forward (RL sampling, rewards, heads, losses)"] = t["forward"] - sum(timer.total.values())
+        prof[rest] = t["forward"] - sum(timer.total.values())
         prof["backward"] = t["backward"]
         prof["optimiser (clip, AdamW, behaviour copy)"] = t["optimiser"]
         return prof
