@@ -187,6 +187,28 @@ def raster_hits(pos: Tensor, pos_e: Tensor, boxes: Tensor, valid: Tensor, cfg: R
     return torch.from_numpy(hit).to(pos.device), torch.from_numpy(hit_e).to(pos.device)
 
 
+def collision_term(traj: Tensor, pos: Tensor, expert: Tensor, pos_e: Tensor, batch: dict, cfg: RewardConfig) -> Tensor:
+    """``1 - [collision]`` per step ``[B, M, n]`` of the plans ``traj``/``pos [B, M, n, 2]`` (the
+    expert's ``expert``/``pos_e [B, n, 2]``), as :class:`RewardConfig` says (module docstring)."""
+    _require(batch, ("agent_fut_boxes",), "compute_rewards (collision term)")
+    valid = agent_mask(batch, cfg.collision_agents).to(traj.device)
+    if cfg.collision_box == "raster":
+        hit, hit_e = raster_hits(pos, pos_e, batch["agent_fut_boxes"], valid, cfg)
+    else:
+        ego_kw = dict(length=cfg.ego_length, width=cfg.ego_width, forward_offset=cfg.ego_forward_offset,
+                      oriented=cfg.collision_box == "oriented")
+        agents = batch["agent_fut_boxes"].to(traj)
+        hit = collision_flags(ego_boxes_from_plan(pos, traj, **ego_kw), agents, valid, cfg.backend)
+        hit_e = (collision_flags(ego_boxes_from_plan(pos_e[:, None], expert[:, None], **ego_kw), agents, valid,
+                                 cfg.backend) if cfg.ignore_expert_collisions else None)
+    if cfg.ignore_expert_collisions:
+        hit = hit & ~hit_e  # [B, M, n]
+    if cfg.collision_needs_fut_valid:
+        _require(batch, ("fut_valid_flag",), "compute_rewards (collision_needs_fut_valid)")
+        hit = hit & batch["fut_valid_flag"].bool().to(hit.device)[:, None, None]
+    return 1.0 - hit.to(traj.dtype)
+
+
 def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) -> dict[str, Tensor]:
     """Per-step rewards of M candidate trajectories (paper section 3.3).
 
@@ -225,22 +247,7 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
 
     ego_kw = dict(length=cfg.ego_length, width=cfg.ego_width, forward_offset=cfg.ego_forward_offset)
     if cfg.collision:
-        _require(batch, ("agent_fut_boxes",), "compute_rewards (collision term)")
-        valid = agent_mask(batch, cfg.collision_agents).to(traj.device)
-        if cfg.collision_box == "raster":
-            hit, hit_e = raster_hits(pos, pos_e, batch["agent_fut_boxes"], valid, cfg)
-        else:
-            agents = batch["agent_fut_boxes"].to(traj)
-            oriented = cfg.collision_box == "oriented"
-            hit = collision_flags(ego_boxes_from_plan(pos, traj, oriented=oriented, **ego_kw), agents, valid, cfg.backend)
-            hit_e = (collision_flags(ego_boxes_from_plan(pos_e[:, None], expert[:, None], oriented=oriented, **ego_kw),
-                                     agents, valid, cfg.backend) if cfg.ignore_expert_collisions else None)
-        if cfg.ignore_expert_collisions:
-            hit = hit & ~hit_e  # [B, M, n]
-        if cfg.collision_needs_fut_valid:
-            _require(batch, ("fut_valid_flag",), "compute_rewards (collision_needs_fut_valid)")
-            hit = hit & batch["fut_valid_flag"].bool().to(hit.device)[:, None, None]
-        terms["collision"] = 1.0 - hit.to(traj.dtype)
+        terms["collision"] = collision_term(traj, pos, expert, pos_e, batch, cfg)
 
     if cfg.map:
         _require(batch, ("drivable_bev",), "compute_rewards (map term)")

@@ -66,12 +66,12 @@ def data_settings(ckpt_data: dict | None, dataroot: str | None = None, version: 
     sig = inspect.signature(NuScenesDataModule.__init__)
     out = {k: p.default for k, p in sig.parameters.items() if k != "self"}
     out.update({k: v for k, v in (ckpt_data or {}).items() if k in out})
+    if dataroot is None and not (ckpt_data or {}).get("dataroot"):
+        raise UserError("coirl sim: --data.dataroot is needed (no --ckpt_path names a training world)")
     if dataroot is not None:
         out["dataroot"] = dataroot
     if version is not None:
         out["version"] = version
-    if not out.get("dataroot"):
-        raise UserError("coirl sim: --data.dataroot is needed (no --ckpt_path names a training world)")
     return out
 
 
