@@ -46,10 +46,15 @@ def load_plan(path: str) -> dict[str, Any]:
     plan = yaml.safe_load(p.read_text()) or {}
     for key in ("dataroot", "seeds", "runs"):
         if key not in plan:
-            raise ValueError(f"{path}: missing field {key!r}")
+            raise UserError(f"{path}: missing field {key!r}")
     names = [r.get("name") for r in plan["runs"]]
     if len(set(names)) != len(names) or None in names:
-        raise ValueError(f"{path}: every run needs a unique 'name'")
+        raise UserError(f"{path}: every run needs a unique 'name'")
+    tw = plan.get("test_world")
+    if tw is not None and (not isinstance(tw, dict) or "dataroot" not in tw):
+        raise UserError(f"{path}: test_world needs a dataroot (a world the training never sees)")
+    if tw is not None and Path(tw["dataroot"]).resolve() == Path(plan["dataroot"]).resolve():
+        raise UserError(f"{path}: test_world.dataroot is the training world {plan['dataroot']}: it must be another")
     return plan
 
 

@@ -12,8 +12,13 @@ from tests.conftest import REPO, TINY_YAML
 
 
 def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
+    import shutil
+
+    other = tmp_path / "test_world"  # stands in for a second world (a copy: the test needs no new synthesis)
+    shutil.copytree(tiny_world, other, ignore=shutil.ignore_patterns("cache"))
     plan = {
         "dataroot": str(tiny_world), "preset": "demo", "seeds": [0],
+        "test_world": {"dataroot": str(other), "split": "val"}, "sim": {"scenes": "scene-0005"},
         "common": [TINY_YAML],
         "runs": [
             {"name": "LAW", "config": str(REPO / "configs/law.yaml")},
@@ -43,6 +48,12 @@ def test_runner_writes_json_markdown_plots(tiny_world, tmp_path):
     assert all(0 <= coirl["test"]["il"][k] < 100 for k in ("L2_avg", "Col_avg"))
     assert coirl["competition"]["history"] and coirl["diagnostics"]
     assert len(saved["longtail"]) == 4  # 2 models x {l2, collision}
+    # each run tested open loop and driven closed loop on the test world; the baselines driven once
+    for r in (law, coirl):
+        assert set(r["test_world"]) >= {"il", "const_vel"} and r["test_world"]["il"]["count"] > 0
+        assert r["sim"]["scenes"] == 1 and 0.0 <= r["sim"]["pdms"] <= 1.0
+    assert set(saved["test_world_baselines"]) == {"cv", "expert"}
+    assert saved["test_world_baselines"]["expert"]["nc"] == 1.0
     md = (out / "results.md").read_text()
     assert "| CoIRL-AD: RL actor |" in md and "| LAW: IL actor |" in md and "## Long-tail subsets" in md
     assert "coirl experiments" in md and "tiny test plan" in md
