@@ -37,6 +37,7 @@ import yaml
 from coirl.config import UserError
 from coirl.atomic import atomic_write_text
 from coirl.experiments_report import render_markdown, write_plots
+from coirl.rl_report import sections as rl_sections
 
 
 def load_plan(path: str) -> dict[str, Any]:
@@ -316,7 +317,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)
-    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
+    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots, rl_sections(doc)))
     return doc
 
 
@@ -341,7 +342,7 @@ def render(out: str) -> None:
         for key in ("notes", "claims", "ablations", "baselines"):
             doc["plan"][key] = current.get(key)
     plots = write_plots(doc["results"], out_dir)
-    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
+    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots, rl_sections(doc)))
 
 
 def experiments_main(argv: list[str]) -> None:

@@ -274,8 +274,9 @@ def write_plots(results: list[dict], out_dir: Path) -> list[str]:
     return files
 
 
-def render_markdown(doc: dict, plots: list[str]) -> str:
-    """The whole results document (see the module docstring)."""
+def render_markdown(doc: dict, plots: list[str], extra: list[str] = ()) -> str:
+    """The whole results document (see the module docstring); ``extra``: sections placed before the
+    paper's claims (the RL side's, :func:`coirl.rl_report.sections`)."""
     plan, results = doc["plan"], doc["results"]
     commits = sorted({r.get("commit", "unknown") for r in results})
     steps = sorted({r["steps"] for r in results})
@@ -298,6 +299,7 @@ def render_markdown(doc: dict, plots: list[str]) -> str:
     for r in results:
         if "note" in r:
             lines.append(f"- {r['name']}: {r['note']}")
+    lines += list(extra)
     lines += ["## The paper's claims", "", *claims(doc), ""]
     abl = ablations(doc)
     if abl:

@@ -170,3 +170,39 @@ def test_runner_resumes_keeping_finished_runs(tmp_path, monkeypatch):
     calls.clear()
     ex.run_plan(str(plan_file), str(out), fresh=True)
     assert len(calls) == 4
+
+
+def _fake_run(name: str, seed: int, col: float, l2: float, pdms: float, at_fault: int) -> dict:
+    tw = {"il": {"Col_avg": col, "L2_avg": l2, **{f"Col_steps{p}": col for p in ("12", "34", "56")},
+                 **{f"L2_steps{p}": l2 for p in ("12", "34", "56")}}}
+    hist = [{"step": s, "sigma_floor_share": 0.5, "vref_std_step1": 0.1, "return_std_step1": 0.4,
+             "collision_signal_step1": 0.2, "adv_corr_pggs": 0.9, "sigma_step1": 0.3, "wm_error_il": 0.01,
+             "wm_error_rl": 0.02} for s in (100, 500, 600)]
+    comp = {"history": [{"step": 100, "score_il": -1.0, "score_rl": -0.5, "winner": "rl", "action": "replace",
+                         "exchanged": True, "score_il_after": -0.5, "score_rl_after": -0.5}]}
+    return {"name": name, "seed": seed, "test_world": tw, "diagnostics": hist, "competition": comp,
+            "sim": {"pdms": pdms, "nc": 1.0, "dac": 1.0, "ep": 0.9, "collisions": at_fault, "at_fault_collisions": at_fault}}
+
+
+def test_rl_report_goal_and_tables_follow_the_numbers():
+    from coirl import rl_report
+
+    results = [_fake_run("LAW", s, col=5.0 + 0.1 * s, l2=2.0, pdms=0.30 + 0.01 * s, at_fault=5) for s in range(3)]
+    results += [_fake_run("good", s, col=3.0 + 0.1 * s, l2=2.0 + 0.01 * s, pdms=0.50, at_fault=2) for s in range(3)]
+    results += [_fake_run("worse", s, col=5.0, l2=2.5, pdms=0.31, at_fault=5) for s in range(3)]
+    doc = {"plan": {"test_world": {"dataroot": "t"}, "rl_report": {"baseline": "LAW", "goal_rows": ["good", "worse"],
+                                                                     "control": {"rl": "good", "imitator": "worse"}}},
+           "results": results, "test_world_baselines": {"cv": {"pdms": 0.4, "nc": 0.5, "dac": 0.5, "ep": 0.9,
+                                                               "collisions": 9, "at_fault_collisions": 8}}}
+    goal = rl_report.goal(doc)
+    assert "**Goal met.**" in goal[0] and goal[0].startswith("- good")
+    assert "**Goal not met.**" in goal[1] and "L2 avg 2.500 ± 0.000 vs 2.000 ± 0.000: not met" in goal[1]
+    assert goal[-1] == "- Rows that meet the goal: good."
+    text = "\n".join(rl_report.sections(doc))
+    assert "| good | IL actor | 2.010 ± 0.010 | 3.100 ± 0.100 |" in text
+    assert "| constant velocity | 0.400 |" in text
+    inst = [ln for ln in text.splitlines() if ln.startswith("| good |") and "0.250" in ln]
+    assert inst  # V_ref / R std = 0.1 / 0.4 over the last 20 %
+    assert "| good | 0 | 1 | 1 | 0 | +0.50 |" in text  # one exchange into the IL actor, its score +0.5
+    assert any(ln.startswith("- test-world Col avg (IL): good") and "differs by -1.900" in ln
+               for ln in rl_report.control(doc))
