@@ -155,6 +155,7 @@ class Competition(pl.Callback):
         collision_protocol: str = "raster",
         mode: str = "exchange",
         exchange: str = "release",
+        measure_exchange: bool = False,
     ) -> None:
         """See the module docstring; ``min_gap`` / ``max_gap`` are on the release score's
         scale (summed over ``every_n_steps`` iterations) and multiplied by ``gap_scale``;
@@ -199,6 +200,7 @@ class Competition(pl.Callback):
         self.modules = list(modules) if modules is not None else list(RELEASE_MODULES)
         self._default_modules = modules is None
         self.exchange = exchange
+        self.measure_exchange = measure_exchange
         self.score = score
         self.score_on = score_on
         self.collision_protocol = collision_protocol
@@ -278,7 +280,7 @@ class Competition(pl.Callback):
             loser = "rl" if winner == "il" else "il"
             if self.mode == "exchange":
                 exchange(pl_module.actors[winner], pl_module.actors[loser], self.modules, action, self.p)
-                if self.score_on == "holdout" and trainer is not None:  # what the exchange did to each actor
+                if self.measure_exchange and self.score_on == "holdout" and trainer is not None:
                     after = self.holdout_scores(trainer, pl_module)
                     if trainer.world_size > 1:
                         after = dict(zip(after, trainer.strategy.reduce(torch.tensor(

@@ -236,7 +236,7 @@ def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
     m = HoldoutModule()
     batches = [make_batch(B=3, seed=1), make_batch(B=2, seed=2)]
     trainer = FakeTrainer(batches, m)
-    comp = Competition(every_n_steps=50, min_gap=0.0, max_gap=1e9, p=0.5, score_on="holdout")
+    comp = Competition(every_n_steps=50, min_gap=0.0, max_gap=1e9, p=0.5, score_on="holdout", measure_exchange=True)
     comp.setup(trainer, m, "fit")
     m.train()
     before = {n: _snapshot(a) for n, a in m.actors.items()}

@@ -141,9 +141,7 @@ def format_sim_table(per_scene: dict[str, dict], summary: dict, title: str) -> s
         lines.append(f"{name:<40}" + "".join(f"{m[METRIC_OF[c]]:>9.3f}" if c not in ("Col", "ColAF")
                                                else f"{m[METRIC_OF[c]]:>9d}" for c in COLUMNS))
     lines.append("-" * len(head))
-    tot = {"collisions": sum(m["collisions"] for m in per_scene.values()),
-           "at_fault_collisions": sum(m["at_fault_collisions"] for m in per_scene.values())}
-    row = {**summary, **tot}
+    row = summary  # its collisions are totals over the scenes
     lines.append(f"{'mean (' + str(summary['scenes']) + ' scenes; Col, Prog_m: totals)':<40}"
                  + "".join(f"{row[METRIC_OF[c]]:>9.3f}" if c not in ("Col", "ColAF") else f"{row[METRIC_OF[c]]:>9d}"
                            for c in COLUMNS))

@@ -193,11 +193,13 @@ SUMMARY_KEYS = ("nc", "dac", "ep", "ttc", "comfort", "pdms")
 
 def summarise(per_scene: dict[str, dict]) -> dict:
     """Means over scenes of the scores, collision rates (share of scenes with any / at-fault
-    collision) and totals."""
+    collision) and totals (collision events, at-fault ones, progress)."""
     ms = list(per_scene.values())
     out = {k: float(np.mean([m[k] for m in ms])) for k in SUMMARY_KEYS}
     out["collision_rate"] = float(np.mean([m["collisions"] > 0 for m in ms]))
     out["at_fault_collision_rate"] = float(np.mean([m["at_fault_collisions"] > 0 for m in ms]))
+    out["collisions"] = int(np.sum([m["collisions"] for m in ms]))  # totals over the scenes
+    out["at_fault_collisions"] = int(np.sum([m["at_fault_collisions"] for m in ms]))
     out["progress_m"] = float(np.sum([m["progress_m"] for m in ms]))
     out["expert_progress_m"] = float(np.sum([m["expert_progress_m"] for m in ms]))
     out["scenes"] = len(ms)

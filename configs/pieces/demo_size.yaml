@@ -43,7 +43,7 @@ data:
   holdout_scenes: 3
   num_past_frames: 1
   batch_size: 8
-  num_workers: 2
+  num_workers: 0  # in the main process: on 2 cores the workers' IPC cost more than they overlap (docs/performance.md)
 trainer:
   max_epochs: -1
   max_steps: 600
