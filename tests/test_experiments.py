@@ -76,8 +76,9 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
 
     lines = md.splitlines()
 
-    def row(label: str) -> list[str]:
-        hits = [ln for ln in lines if ln.startswith(f"| {label} |")]
+    def row(label: str, section: str = "## Planners") -> list[str]:
+        start = next(i for i, ln in enumerate(lines) if ln.startswith(section))
+        hits = [ln for ln in lines[start:] if ln.startswith(f"| {label} |")]
         assert hits, f"no row {label!r} in results.md"
         return [c.strip() for c in hits[0].strip("|").split("|")][1:]
 
@@ -89,11 +90,11 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
             assert cells[:len(COLUMNS)] == [agg([x["test"][actor][c] for x in same]) for c in COLUMNS]
         for actor, curve in r["val_curve"].items():
             a, b, pct = convergence(curve, r["steps"])
-            cells = row(f"{r['name']} | {ACTOR_LABEL[actor]}")
+            cells = row(f"{r['name']} | {ACTOR_LABEL[actor]}", "## Budget: convergence")
             assert cells[1:4] == [agg([a]), agg([b]), agg([pct])]
         if r["competition"]:
             c = competition_counts(r["competition"])
-            cells = row(f"{r['name']} | {r['seed']}")
+            cells = row(f"{r['name']} | {r['seed']}", "## Competition")
             assert cells[1:7] == [str(c[k]) for k in ("comparisons", "keep", "merge", "replace", "wins_il", "wins_rl")]
             assert c["comparisons"] == c["keep"] + c["merge"] + c["replace"]
             assert c["wins_il"] + c["wins_rl"] == c["merge"] + c["replace"]  # a keep has no winner
@@ -110,7 +111,7 @@ def assert_markdown_matches_json(md: str, doc: dict) -> None:
         if not r["test"]:  # an empty subset (no collision at 3 s of either model, say): no row
             assert r["n_tokens"] == 0
             continue
-        cells = row(f"{r['name']}: IL actor")
+        cells = row(f"{r['name']}: IL actor", "## Long-tail subsets")
         assert cells[3] == agg([x["test"]["il"]["L2_avg"] for x in doc["longtail"] if x["name"] == r["name"]])
 
 
