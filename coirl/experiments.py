@@ -171,7 +171,7 @@ def val_curves(log_dir: Path) -> dict[str, list[list[float]]]:
 
 
 TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments.py", ":!coirl/experiments_report.py",
-                 ":!configs/experiments")
+                 ":!coirl/rl_report.py", ":!configs/experiments")
 
 
 def code_commit() -> str:
