@@ -153,3 +153,16 @@ def test_a_base_already_read_is_not_read_again():
                             "--config", str(REPO / "configs/coirl_release.yaml")])
     files = [Path(c).resolve() for c in chain[2::2]]
     assert len(files) == len(set(files)) == 6 and files[-1].name == "coirl_release.yaml"
+
+
+def test_help_lists_every_subcommand_with_one_line(capsys):
+    from coirl.cli import SUBCOMMANDS
+
+    main(["--help"])
+    out = capsys.readouterr().out.splitlines()
+    rows = [ln.split()[0] for ln in out if ln.startswith("  ")]
+    assert rows == list(SUBCOMMANDS) == ["fit", "validate", "test", "predict", "data", "sim", "export", "experiments"]
+    assert all(len(ln.split()) > 2 for ln in out if ln.startswith("  "))  # each with its line of help
+    with pytest.raises(SystemExit) as e:
+        main(["train"])
+    assert e.value.code == 2 and "unknown subcommand 'train'" in capsys.readouterr().err
