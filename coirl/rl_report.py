@@ -222,6 +222,51 @@ def control(doc: dict) -> list[str]:
     return out
 
 
+def _compare(a: list[float], b: list[float]) -> str:
+    """``a`` against ``b`` over seeds: the difference of the means, or "within seed spread"."""
+    if not a or not b:
+        return "not measured"
+    spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (a, b))
+    d = statistics.mean(a) - statistics.mean(b)
+    return f"{agg(a)} vs {agg(b)}: " + ("within seed spread" if abs(d) <= spread
+                                       else f"{'higher' if d > 0 else 'lower'} by {abs(d):.3f} (spread {spread:.3f})")
+
+
+def _args(run: dict) -> list[str]:
+    return list(((run.get("spec") or {}).get("run") or {}).get("args") or [])
+
+
+def mechanisms(doc: dict) -> list[str]:
+    """Each mechanism row of ``rl_report.mechanisms`` against the observer row: what it changed (its
+    arguments beyond the observer's), the RL actor's test-world Col avg, Col at steps 5-6 and L2 avg,
+    and every instrument whose seed means moved by more than the seed spread (before -> after)."""
+    spec = doc["plan"].get("rl_report") or {}
+    results, base = doc["results"], spec.get("observer")
+    base_runs = _runs(results, base)
+    if not base_runs:
+        return []
+    lines = []
+    for row in spec.get("mechanisms", []):
+        runs = _runs(results, row)
+        if not runs:
+            continue
+        changed = [a for a in _args(runs[0]) if a not in _args(base_runs[0])]
+        parts = []
+        for label, key in (("RL actor Col avg", "Col_avg"), ("Col steps 5-6", "Col_steps56"), ("L2 avg", "L2_avg")):
+            get = (lambda r, k=key: r["test_world"]["rl"][k])
+            parts.append(f"{label} {_compare(_vals(runs, get), _vals(base_runs, get))}")
+        moved = []
+        for label, f in INSTRUMENTS:
+            a = _vals(runs, lambda r, f=f: f(r.get("diagnostics") or []))
+            b = _vals(base_runs, lambda r, f=f: f(r.get("diagnostics") or []))
+            text = _compare(a, b)
+            if a and b and "within" not in text:
+                moved.append(f"{label} {agg(b)} -> {agg(a)}")
+        lines.append(f"- **{row}** (`{' '.join(changed) or 'no argument'}`): " + "; ".join(parts)
+                     + ". Instruments moved beyond the spread: " + ("; ".join(moved) if moved else "none") + ".")
+    return lines
+
+
 def sections(doc: dict) -> list[str]:
     """The RL sections (empty for a plan without a test world)."""
     results = doc["results"]
@@ -245,6 +290,11 @@ def sections(doc: dict) -> list[str]:
                   "coirl/rl/instruments.py: what the z-scored advantage can carry. A V_ref / R std ratio near 0 "
                   "means the dreaming critic's term barely varies within a group; a correlation near 1 means ADCGS "
                   "ranks a group's samples as the plain return does.", "", *inst, ""]
+    mech = mechanisms(doc)
+    if mech:
+        lines += [f"## Each mechanism alone (against {(doc['plan'].get('rl_report') or {}).get('observer')}, test world)", "",
+                  "The observer row scores but never exchanges, so its RL actor shows what RL learns by itself. "
+                  "Each mechanism row changes one thing on top of it.", "", *mech, ""]
     exc = exchanges_table(results)
     if exc:
         lines += ["## What reaches the deployed actor", "", *exc, ""]

@@ -207,3 +207,26 @@ def test_rl_report_goal_and_tables_follow_the_numbers():
     assert "| good | 0 | 1 | 1 | 0 | +0.50 |" in text  # one exchange into the IL actor, its score +0.5
     assert any(ln.startswith("- test-world Col avg (IL): good") and "differs by -1.900" in ln
                for ln in rl_report.control(doc))
+
+
+def test_rl_report_mechanisms_compare_each_row_with_the_observer():
+    """A mechanism row's line names its own arguments, the RL actor's test-world change against the
+    observer's (with the seed spread) and only the instruments that moved beyond the spread."""
+    from coirl import rl_report
+
+    def run(name, seed, rl_col, floor, args):
+        r = _fake_run(name, seed, col=4.0, l2=2.0, pdms=0.3, at_fault=3)
+        r["test_world"]["rl"] = {"Col_avg": rl_col + 0.1 * seed, "Col_steps56": rl_col, "L2_avg": 2.0}
+        for h in r["diagnostics"]:
+            h["sigma_floor_share"] = floor + 0.01 * seed
+        r["spec"] = {"run": {"args": ["--competition.mode", "observe", *args]}}
+        return r
+
+    results = [run("observer", s, 4.0, 0.5, []) for s in range(3)]
+    results += [run("sigma", s, 3.0, 0.0, ["--model.sigma_bound", "offset"]) for s in range(3)]
+    doc = {"plan": {"rl_report": {"observer": "observer", "mechanisms": ["sigma", "missing"]}}, "results": results}
+    (line,) = rl_report.mechanisms(doc)
+    assert line.startswith("- **sigma** (`--model.sigma_bound offset`): ")
+    assert "RL actor Col avg 3.100 ± 0.100 vs 4.100 ± 0.100: lower by 1.000 (spread 0.100)" in line
+    assert "L2 avg 2.000 ± 0.000 vs 2.000 ± 0.000: within seed spread" in line
+    assert line.endswith("Instruments moved beyond the spread: sigma at floor (share) 0.510 ± 0.010 -> 0.010 ± 0.010.")

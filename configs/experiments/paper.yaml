@@ -1,5 +1,5 @@
 # The paper's rows on the synthetic demo world, at the demo's model size and budget
-# (issue "Fresh results"). Run: coirl experiments --plan configs/experiments/paper.yaml --out docs
+# (issue "Fresh results"). Run: coirl experiments --plan configs/experiments/paper.yaml --out docs/paper
 # Every row gets configs/experiments/demo_cpu.yaml (the demo's model, data and 600 iterations,
 # validation every 120); rows differ only in their own config and args, as in the paper's tables.
 dataroot: data/synth-demo
@@ -36,6 +36,13 @@ baselines:  # each row's actors against the baseline's IL actor of the same sett
   LAW: [LAW inv. AR, CoIRL-AD, CoIRL-AD l2-holdout comp, CoIRL-AD w/o comp, CoIRL-AD w/o wm, CoIRL-AD pg release]
   LAW cross-city: [CoIRL-AD cross-city]
 notes: |
+  Stale: these runs used training code 2b42d49 (2026-12-16). Since then the training path
+  changed (the redesign, the fidelity switches of issue 23, per-iteration RNG seeding for exact
+  resume, the RL instruments of issue 24), so a rerun will not give these figures bit for bit.
+  (The demo-size overlay of every row keeps coirl's decoders, depth bins and L1 normalisation,
+  so the rows' model form is the one they ran with.) The current RL-side plan and its verdicts are in
+  docs/results.md (configs/experiments/rl.yaml).
+
   Budget and world. The demo world (56 scenes: 39 trained on after 3 held out, 14 validation
   scenes, 308 samples) and the demo's model (small CNN, D = 64, frames T-1 and T compared by the
   camera-only ground-motion matcher), 600 iterations of batch 8, instead of the bench world and

@@ -49,18 +49,24 @@ runs:
   # both actors with no mask (as LAW), the acting competition: against LAW directly
   - {name: no mask acting comp, config: configs/demo.yaml,
      args: [--competition.exchange, decision_path, --causal_mask.il, none, --causal_mask.rl, none]}
+  # stage 2, the combination of what helped (chosen from seeds 0-1 of the rows above): both actors
+  # unmasked, the acting competition exchanging the whole decision path, imitation on displacements
+  # in the reward (the RL actor's L2 stays near the IL actor's) and the paper's G = 32
+  - {name: combination, config: configs/demo.yaml,
+     args: [--competition.exchange, decision_path, --causal_mask.il, none, --causal_mask.rl, none,
+            --model.reward.imitation_on, displacement, --model.group_size, "32"]}
 rl_report:  # the rows the report's RL sections compare
   baseline: LAW
   observer: observer
   mechanisms: [observer no collision, observer displacement imitation, observer sigma offset,
                observer collision penalty, observer trained critic, observer G32]
   goal_rows: [CoIRL-AD, CoIRL-AD decision path, acting comp, second imitator, reward-holdout comp,
-              no mask acting comp]
+              no mask acting comp, combination]
   control: {rl: acting comp, imitator: second imitator}
 claims:
   - {claim: CoIRL-AD beats LAW in-city, model: CoIRL-AD, baseline: LAW}
 baselines:
   LAW: [CoIRL-AD, observer, CoIRL-AD decision path, acting comp, second imitator, reward-holdout comp,
-        no mask acting comp]
+        no mask acting comp, combination]
 notes: |
   (written after the runs: see docs/results.md)
