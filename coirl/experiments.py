@@ -51,12 +51,20 @@ def load_plan(path: str) -> dict[str, Any]:
     names = [r.get("name") for r in plan["runs"]]
     if len(set(names)) != len(names) or None in names:
         raise UserError(f"{path}: every run needs a unique 'name'")
+    for r in plan["runs"]:
+        if "seeds" in r and not set(r["seeds"]) <= set(plan["seeds"]):
+            raise UserError(f"{path}: run {r['name']!r}: seeds {r['seeds']} must be among the plan's {plan['seeds']}")
     tw = plan.get("test_world")
     if tw is not None and (not isinstance(tw, dict) or "dataroot" not in tw):
         raise UserError(f"{path}: test_world needs a dataroot (a world the training never sees)")
     if tw is not None and Path(tw["dataroot"]).resolve() == Path(plan["dataroot"]).resolve():
         raise UserError(f"{path}: test_world.dataroot is the training world {plan['dataroot']}: it must be another")
     return plan
+
+
+def plan_jobs(plan: dict) -> list[tuple[int, dict]]:
+    """The plan's (seed, run) jobs, seed-major; a run with its own ``seeds`` runs only those."""
+    return [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
 
 
 def _slug(name: str) -> str:
@@ -273,7 +281,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     done = {json.dumps(r.get("spec"), sort_keys=True): r for r in ([] if fresh else _finished(out_dir))}
     results: list[dict] = []
     target = out_dir / (f"results.shard{shard[0]}.json" if shard else "results.json")
-    jobs = [(seed, run) for seed in plan["seeds"] for run in plan["runs"]]
+    jobs = plan_jobs(plan)
     for j, (seed, run) in enumerate(jobs):
         spec = run_spec(plan, run, seed, extra)
         key = json.dumps(spec, sort_keys=True)
@@ -328,7 +336,7 @@ def render(out: str) -> None:
     out_dir = Path(out)
     doc = json.loads((out_dir / "results.json").read_text())
     if not doc.get("complete", True):  # an interrupted plan: render what has finished
-        n_runs = len(doc["plan"]["runs"]) * len(doc["plan"]["seeds"])
+        n_runs = len(plan_jobs(doc["plan"]))
         doc.setdefault("command", f"coirl experiments --plan {doc['plan_file']} --out {out} (partial: "
                        f"{len(doc['results'])} of {n_runs} runs finished)")
         doc.setdefault("date", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(max(

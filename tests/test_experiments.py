@@ -230,3 +230,21 @@ def test_rl_report_mechanisms_compare_each_row_with_the_observer():
     assert "RL actor Col avg 3.100 ± 0.100 vs 4.100 ± 0.100: lower by 1.000 (spread 0.100)" in line
     assert "L2 avg 2.000 ± 0.000 vs 2.000 ± 0.000: within seed spread" in line
     assert line.endswith("Instruments moved beyond the spread: sigma at floor (share) 0.510 ± 0.010 -> 0.010 ± 0.010.")
+
+
+def test_a_run_can_name_its_own_seeds(tmp_path):
+    """``seeds`` on a run restricts it to those of the plan's seeds (seed-major job order), and a
+    seed outside the plan's is an error naming the run."""
+    from coirl import experiments as ex
+    from coirl.config import UserError
+
+    plan = {"dataroot": "d", "seeds": [0, 1, 2], "runs": [{"name": "A", "config": "a.yaml"},
+                                                          {"name": "B", "config": "b.yaml", "seeds": [0, 2]}]}
+    path = tmp_path / "plan.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    jobs = ex.plan_jobs(ex.load_plan(str(path)))
+    assert [(s, r["name"]) for s, r in jobs] == [(0, "A"), (0, "B"), (1, "A"), (2, "A"), (2, "B")]
+    plan["runs"][1]["seeds"] = [3]
+    path.write_text(yaml.safe_dump(plan))
+    with pytest.raises(UserError, match="run 'B': seeds \\[3\\] must be among"):
+        ex.load_plan(str(path))
