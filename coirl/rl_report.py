@@ -202,25 +202,26 @@ def goal(doc: dict) -> list[str]:
 
 
 def control(doc: dict) -> list[str]:
-    """The second-imitator control: the acting competition with a policy-gradient RL actor against
-    the same competition with an RL actor that only imitates (no RL information)."""
-    spec = (doc["plan"].get("rl_report") or {}).get("control") or {}
+    """The second-imitator controls: each ``{rl, imitator}`` pair of ``rl_report.control`` (one pair
+    or a list) sets an acting competition with a policy-gradient RL actor against the same
+    competition with an RL actor that only imitates (no RL information)."""
+    spec = (doc["plan"].get("rl_report") or {}).get("control") or []
     results = doc["results"]
-    rl, im = spec.get("rl"), spec.get("imitator")
-    if not (rl and im and _runs(results, rl) and _runs(results, im)):
-        return []
     out = []
-    for label, get in (("test-world Col avg (IL)", lambda r: r["test_world"]["il"]["Col_avg"]),
-                       ("test-world L2 avg (IL)", lambda r: r["test_world"]["il"]["L2_avg"]),
-                       ("PDMS", lambda r: r["sim"]["pdms"])):
-        a, b = _vals(_runs(results, rl), get), _vals(_runs(results, im), get)
-        if a and b:
-            spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (a, b))
-            d = statistics.mean(a) - statistics.mean(b)
-            out.append(f"- {label}: {rl} {agg(a)} vs {im} {agg(b)}: "
-                       + ("within seed spread" if abs(d) <= spread else f"differs by {d:+.3f} (spread {spread:.3f})"))
+    for pair in [spec] if isinstance(spec, dict) else spec:
+        rl, im = pair.get("rl"), pair.get("imitator")
+        if not (rl and im and _runs(results, rl) and _runs(results, im)):
+            continue
+        for label, get in (("test-world Col avg (IL)", lambda r: r["test_world"]["il"]["Col_avg"]),
+                           ("test-world L2 avg (IL)", lambda r: r["test_world"]["il"]["L2_avg"]),
+                           ("PDMS", lambda r: r["sim"]["pdms"])):
+            a, b = _vals(_runs(results, rl), get), _vals(_runs(results, im), get)
+            if a and b:
+                spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (a, b))
+                d = statistics.mean(a) - statistics.mean(b)
+                out.append(f"- {label}: {rl} {agg(a)} vs {im} {agg(b)}: "
+                           + ("within seed spread" if abs(d) <= spread else f"differs by {d:+.3f} (spread {spread:.3f})"))
     return out
-
 
 def _compare(a: list[float], b: list[float]) -> str:
     """``a`` against ``b`` over seeds: the difference of the means, or "within seed spread"."""

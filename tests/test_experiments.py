@@ -207,6 +207,9 @@ def test_rl_report_goal_and_tables_follow_the_numbers():
     assert "| good | 0 | 1 | 1 | 0 | +0.50 |" in text  # one exchange into the IL actor, its score +0.5
     assert any(ln.startswith("- test-world Col avg (IL): good") and "differs by -1.900" in ln
                for ln in rl_report.control(doc))
+    doc["plan"]["rl_report"]["control"] = [{"rl": "good", "imitator": "worse"}, {"rl": "LAW", "imitator": "worse"}]
+    lines = rl_report.control(doc)
+    assert len(lines) == 6 and lines[3].startswith("- test-world Col avg (IL): LAW 5.100 ± 0.100 vs worse 5.000")
 
 
 def test_rl_report_mechanisms_compare_each_row_with_the_observer():

@@ -1,5 +1,5 @@
 # Does what the RL actor learns reach the deployed planner? (issue 24) Run:
-#   coirl experiments --plan configs/experiments/rl.yaml --out docs/rl
+#   coirl experiments --plan configs/experiments/rl.yaml --out docs
 # Every row gets the demo's size and budget (configs/experiments/demo_cpu.yaml) on the demo world,
 # 3 seeds, and is then tested on a second world it never saw (the demo preset with seed 1: open
 # loop on all 56 scenes, coirl sim on its 14 validation scenes). The test world decides nothing:
@@ -55,18 +55,24 @@ runs:
   - {name: combination, config: configs/demo.yaml,
      args: [--competition.exchange, decision_path, --causal_mask.il, none, --causal_mask.rl, none,
             --model.reward.imitation_on, displacement, --model.group_size, "32"]}
+  # its second-imitator control: the same, with an RL actor that has no policy gradient and a strong
+  # BC term (no RL information)
+  - {name: combination imitator, config: configs/demo.yaml,
+     args: [--competition.exchange, decision_path, --causal_mask.il, none, --causal_mask.rl, none,
+            --model.reward.imitation_on, displacement, --model.group_size, "32",
+            --model.pg_estimator, release, --model.beta, "1.0"]}
 rl_report:  # the rows the report's RL sections compare
   baseline: LAW
   observer: observer
   mechanisms: [observer no collision, observer displacement imitation, observer sigma offset,
                observer collision penalty, observer trained critic, observer G32]
   goal_rows: [CoIRL-AD, CoIRL-AD decision path, acting comp, second imitator, reward-holdout comp,
-              no mask acting comp, combination]
-  control: {rl: acting comp, imitator: second imitator}
+              no mask acting comp, combination, combination imitator]
+  control: [{rl: acting comp, imitator: second imitator}, {rl: combination, imitator: combination imitator}]
 claims:
   - {claim: CoIRL-AD beats LAW in-city, model: CoIRL-AD, baseline: LAW}
 baselines:
   LAW: [CoIRL-AD, observer, CoIRL-AD decision path, acting comp, second imitator, reward-holdout comp,
-        no mask acting comp, combination]
+        no mask acting comp, combination, combination imitator]
 notes: |
   (written after the runs: see docs/results.md)
