@@ -1,7 +1,7 @@
 # base: pieces/trainer.yaml
 # base: pieces/model_paper.yaml
 # base: pieces/data_paper.yaml
-# CoIRL-AD (paper Table of hyperparameters; REFERENCE s.2): decoupled IL and RL actors,
+# CoIRL-AD (the paper's table of hyperparameters): decoupled IL and RL actors,
 # backward planning (inverse causal mask) for both actors (Table causality, row 'inv. AR'), step-aware group sampling (G = 32), dreaming critic
 # (gamma = 0.5, EMA 0.9), beta = 0.005, competition every k = 100 iterations.
 model:

@@ -27,8 +27,8 @@ model:
   wm_state_grad: false
   rl_init_from_il: true
   motion: ground
-  # The demo keeps our decoders, depth bins and L1 normalisation (docs/demo.md: the release's
-  # decoders measured on the demo):
+  # The demo keeps our decoders, depth bins and L1 normalisation: with the release's decoders the
+  # demo's IL actor was 0.125 m worse over seeds 0-2 (docs/demo.md, "The decoders"):
   query_decoder: detr
   depth_start: 1.0
   imitation_norm: valid

@@ -1,8 +1,8 @@
-# The paper's model sizes (REFERENCE s.1): Swin-T last stage, D = 256, 6x6 latent tokens,
+# The paper's model sizes (its implementation details): Swin-T last stage, D = 256, 6x6 latent tokens,
 # 64 depth bins, AdamW lr 5e-5 (backbone x0.1), 500 warm-up iterations, clip 35.
 model:
   backbone: swin_t
-  # torchvision's ImageNet-1k weights (REFERENCE s.1; the release loads swin_tiny_patch4_window7_224),
+  # torchvision's ImageNet-1k weights (the release loads swin_tiny_patch4_window7_224),
   # downloaded once into the torch hub cache. Offline: a local state dict path, or null (random init).
   backbone_weights: imagenet
   embed_dims: 256
