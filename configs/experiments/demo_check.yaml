@@ -12,4 +12,8 @@ runs:
 baselines:
   demo: [demo release decoders]
 notes: |
-  (written after the runs: see docs/demo.md)
+  Machine and code: the project's 2-core Intel Xeon (KVM) machine of 2026-12-18, two runs at a
+  time with --num_threads 1, training code bc4f3c6 (2129c12 after it changed only config
+  comments). The demo's IL actor beats constant velocity (2.293 m) on all five seeds; the
+  release's decoders are 0.125 m worse than ours over seeds 0-2 (beyond both seed spreads), so
+  the demo keeps ours (docs/demo.md).

@@ -77,7 +77,8 @@ baselines:
 notes: |
   Machine and code. Every run: this project's 2-core Intel Xeon (KVM) machine of 2026-12-18, two
   to four runs at a time with --num_threads 1, training code bc4f3c6 (recorded by every run). The
-  two stage-2 rows ran last with the same code (their own plan files, results merged by spec).
+  two stage-2 rows ran last with the same code (their own plan files, results merged by spec). The
+  one later commit to the training path, 2129c12, changed only comments in three config files.
 
   The goal is not met. No row's deployed actor beats LAW (no mask) open and closed loop:
   - Open loop, one row meets it: "combination" (both actors unmasked, the acting competition
