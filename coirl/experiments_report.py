@@ -114,13 +114,19 @@ def competition_table(results: list[dict]) -> list[str]:
     return lines if n else []
 
 
+def seed_gap(model: list[float], base: list[float]) -> tuple[float, float]:
+    """The verdict rule's two numbers: the difference of the seed means (model - base) and the
+    spread it is judged against, the larger of the two seed standard deviations."""
+    spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (model, base))
+    return statistics.mean(model) - statistics.mean(base), spread
+
+
 def verdict(model: list[float], base: list[float], words: tuple[str, str] = ("reproduced", "not reproduced")) -> str:
     """``words[0]`` (the model's seed mean is lower by more than the larger seed std),
     ``words[1]`` (higher by more than that), else ``within seed spread``."""
     if not model or not base:
         return "not measured"
-    spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (model, base))
-    diff = statistics.mean(model) - statistics.mean(base)
+    diff, spread = seed_gap(model, base)
     if abs(diff) <= spread:
         return "within seed spread"
     return words[0] if diff < 0 else words[1]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import statistics
 
-from coirl.experiments_report import ACTOR_LABEL, agg
+from coirl.experiments_report import ACTOR_LABEL, agg, seed_gap
 
 PAIRS = ("12", "34", "56")
 SIM_KEYS = (("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("EP", "ep"), ("collisions", "collisions"),
@@ -149,23 +149,17 @@ def _goal_parts(results: list[dict], row: str, base: str, cv_pdms: float | None)
     def sim(name, key):
         return _vals(_runs(results, name), lambda r: r["sim"][key])
 
-    def diff(m, b):
-        if not m or not b:
-            return None, None
-        spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (m, b))
-        return statistics.mean(m) - statistics.mean(b), spread
-
     parts, ok = [], True
     for label, m, b, better in (("Col avg", tw(row, "Col_avg"), tw(base, "Col_avg"), "lower"),
                                 ("L2 avg", tw(row, "L2_avg"), tw(base, "L2_avg"), "no worse"),
                                 ("PDMS", sim(row, "pdms"), sim(base, "pdms"), "higher"),
                                 ("at-fault collisions", sim(row, "at_fault_collisions"),
                                  sim(base, "at_fault_collisions"), "fewer")):
-        d, spread = diff(m, b)
-        if d is None:
+        if not m or not b:
             parts.append(f"{label}: not measured")
             ok = False
             continue
+        d, spread = seed_gap(m, b)
         if better == "no worse":
             met = d <= spread
         elif better == "higher":
@@ -217,8 +211,7 @@ def control(doc: dict) -> list[str]:
                            ("PDMS", lambda r: r["sim"]["pdms"])):
             a, b = _vals(_runs(results, rl), get), _vals(_runs(results, im), get)
             if a and b:
-                spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (a, b))
-                d = statistics.mean(a) - statistics.mean(b)
+                d, spread = seed_gap(a, b)
                 out.append(f"- {label}: {rl} {agg(a)} vs {im} {agg(b)}: "
                            + ("within seed spread" if abs(d) <= spread else f"differs by {d:+.3f} (spread {spread:.3f})"))
     return out
@@ -227,8 +220,7 @@ def _compare(a: list[float], b: list[float]) -> str:
     """``a`` against ``b`` over seeds: the difference of the means, or "within seed spread"."""
     if not a or not b:
         return "not measured"
-    spread = max(statistics.stdev(v) if len(v) > 1 else 0.0 for v in (a, b))
-    d = statistics.mean(a) - statistics.mean(b)
+    d, spread = seed_gap(a, b)
     return f"{agg(a)} vs {agg(b)}: " + ("within seed spread" if abs(d) <= spread
                                        else f"{'higher' if d > 0 else 'lower'} by {abs(d):.3f} (spread {spread:.3f})")
 
