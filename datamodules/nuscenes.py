@@ -21,9 +21,11 @@ Augmentation (``augment=True``, train split only; :mod:`.augment`): the release'
 photometric distortion (``photometric_distortion``) on the 0-255 views, then
 normalisation, then GridMask (``grid_mask_prob``) on the normalised views: one mask
 per backbone input (frame T with its past frames, and frame T-3 with its own), shared
-by the 6 views. Drawn from torch's RNG, which Lightning / the DataLoader seed per
-worker from the train loader's seeded generator (deterministic for a seed); the
-cached pixels are copied first, never changed.
+by the 6 views. The train loader's keys are ``(index, sample_seed)``
+(:class:`.sampling.EpochShuffle`), and a sample's draws come from a generator seeded by
+its ``sample_seed``, a function of (seed, epoch, sample): the same whichever worker loads
+it, also after a resume. A plain integer key draws from torch's global RNG. The cached
+pixels are copied first, never changed.
 
 Temporal variant: ``img_past [P, V, 3, H, W]`` holds T-1..T-P and
 ``img_prev_past`` the P frames before T-3, walking ``prev_idx``; at a scene start
@@ -48,6 +50,7 @@ from torchdata.stateful_dataloader import StatefulDataLoader
 from .augment import GridMask, PhotometricDistortion
 from .cache import Cache, DataError, load_cache
 from .prepare import cache_path, expected_settings, prepare, validate_dataroot
+from .sampling import EpochShuffle
 from .schema import (AGENT_HUMAN, AGENT_VEHICLE, BEV_SIZE, CAMERAS, EVAL_RANGE_X, EVAL_RANGE_Y, N_FUTURE,
                      N_HISTORY, agent_group)
 
@@ -278,22 +281,24 @@ class NuScenesDataset(Dataset):
 
         return self.store.get(i, load) if self.store is not None else load()
 
-    def images(self, i: int, switches: torch.Tensor | None = None) -> torch.Tensor:
+    def images(self, i: int, switches: torch.Tensor | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
         """``[V, 3, H, W]`` float32 normalised views of cache sample ``i``; with ``switches``
-        (``[7]`` bool of :meth:`PhotometricDistortion.draw_switches`) photometrically distorted."""
+        (``[7]`` bool of :meth:`PhotometricDistortion.draw_switches`) photometrically distorted,
+        its values drawn from ``generator``."""
         x = torch.from_numpy(self._views_u8(i)[:, :, self.crop_top:]).float()  # a copy: the cached pixels stay untouched
         if self.photometric is not None and switches is not None:
-            x = self.photometric(x, switches)
+            x = self.photometric(x, switches, generator)
         return x.mul_(self.scale).sub_(self.shift)  # (x / 255 - mean) / std, contiguous and in place
 
-    def _apply_grid_mask(self, out: dict) -> None:
+    def _apply_grid_mask(self, out: dict, generator: torch.Generator | None = None) -> None:
         """GridMask on ``out`` in place of its image tensors: one draw for frame T with its
         past frames (``img``, ``img_past``: one early-fused backbone input), one for T-3."""
         if self.grid_mask is None:
             return
         h, w = out["img"].shape[-2:]
         for keys in (("img", "img_past"), ("img_prev", "img_prev_past")):
-            mask = self.grid_mask.draw(h, w)
+            mask = self.grid_mask.draw(h, w, generator)
             if mask is not None:
                 for key in keys:
                     if key in out:
@@ -328,7 +333,11 @@ class NuScenesDataset(Dataset):
             "agent_eval_mask": torch.from_numpy(evalm),
         }
 
-    def __getitem__(self, k: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Sample ``key``: an index, or ``(index, sample_seed)`` from :class:`.sampling.EpochShuffle`
+        (the augmentation's draws then come from a generator seeded by ``sample_seed``)."""
+        k, sample_seed = key if isinstance(key, tuple) else (key, None)
+        gen = torch.Generator().manual_seed(sample_seed) if sample_seed is not None else None
         i = int(self.indices[k])
         a, meta = self.cache.arrays, self.cache.meta
         j = int(a["prev3_idx"][i])
@@ -336,11 +345,11 @@ class NuScenesDataset(Dataset):
         # repeated) is read and normalised once. The photometric switches are drawn once
         # per sample, shared by all its frames (the release's aug_random_int).
         frames: dict[int, torch.Tensor] = {}
-        switches = self.photometric.draw_switches() if self.photometric is not None else None
+        switches = self.photometric.draw_switches(gen) if self.photometric is not None else None
 
         def views(idx: int) -> torch.Tensor:
             if idx not in frames:
-                frames[idx] = self.images(idx, switches)
+                frames[idx] = self.images(idx, switches, gen)
             return frames[idx]
 
         out = {
@@ -366,7 +375,7 @@ class NuScenesDataset(Dataset):
         if self.num_past_frames > 0:
             out["img_past"] = torch.stack([views(p) for p in self.past_indices(i)])
             out["img_prev_past"] = torch.stack([views(p) for p in self.past_indices(j)])
-        self._apply_grid_mask(out)
+        self._apply_grid_mask(out, gen)
         out.update(self.agents(i))
         return out
 
@@ -485,7 +494,9 @@ class NuScenesDataModule(L.LightningDataModule):
         train_slice_scenes: evaluate this many train scenes (evenly spaced among the trained
             ones) beside validation, as a second validation loader (``train_slice/...``
             metrics): a diagnostic of over- and under-fitting. 0 (default): none.
-        seed: train shuffling seed.
+        seed: the training order and augmentation seed (:class:`.sampling.EpochShuffle`);
+            None (default): the run's seed (``seed_everything``, Lightning's ``PL_GLOBAL_SEED``;
+            0 without one), so seeds of a plan differ in data order too.
         prepare_workers: processes of the cache build (None: automatic).
     """
 
@@ -501,7 +512,7 @@ class NuScenesDataModule(L.LightningDataModule):
                  num_past_frames: int = 0, batch_size: int = 1, num_workers: int = 0,
                  synthesize: bool = False, synth_preset: str = "demo", synth_seed: int = 0,
                  image_cache: bool = True, image_cache_max_gb: float = 16.0, max_agents: int | None = None,
-                 holdout_scenes: int = 0, train_slice_scenes: int = 0, seed: int = 0, prepare_workers: int | None = None,
+                 holdout_scenes: int = 0, train_slice_scenes: int = 0, seed: int | None = None, prepare_workers: int | None = None,
                  crop_top: int = 0):
         super().__init__()
         self.save_hyperparameters()
@@ -630,13 +641,27 @@ class NuScenesDataModule(L.LightningDataModule):
 
     # -- loaders
     def _loader(self, which: str, shuffle: bool) -> DataLoader:
-        """A ``StatefulDataLoader`` (torchdata): Lightning saves its position and sampler
-        state in checkpoints, so a run stopped mid-epoch resumes at the next batch."""
+        """A ``StatefulDataLoader`` (torchdata): Lightning saves its position in checkpoints, so a
+        run stopped mid-epoch resumes at the next batch. Shuffled, its order is a function of
+        (``seed``, epoch) (:class:`.sampling.EpochShuffle`, this rank's share under DDP); the
+        generator only seeds the workers' base seed, so no loader draws from the global RNG."""
         hp = self.hparams
-        gen = torch.Generator().manual_seed(hp.seed) if shuffle else None
-        return StatefulDataLoader(self.dataset(which), batch_size=hp.batch_size, shuffle=shuffle, generator=gen,
+        ds = self.dataset(which)
+        seed = self.data_seed()
+        sampler = None
+        if shuffle:
+            trainer = getattr(self, "trainer", None)
+            ranks = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+            sampler = EpochShuffle(ds, num_replicas=ranks[0], rank=ranks[1], seed=seed)
+        return StatefulDataLoader(ds, batch_size=hp.batch_size, sampler=sampler,
+                                  generator=torch.Generator().manual_seed(seed),
                                   num_workers=hp.num_workers, collate_fn=collate,
                                   persistent_workers=hp.num_workers > 0, drop_last=False)
+
+    def data_seed(self) -> int:
+        """``--data.seed``, or the run's seed when it is None (``PL_GLOBAL_SEED``, else 0)."""
+        seed = self.hparams.seed
+        return int(seed) if seed is not None else int(os.environ.get("PL_GLOBAL_SEED", 0))
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
