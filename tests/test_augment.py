@@ -205,10 +205,52 @@ def test_augmentation_leaves_the_image_cache_on_disk_unchanged(root):
     assert path.read_bytes() == before
 
 
-def test_worker_augmentation_is_deterministic_for_the_loader_seed(root):
-    def first_batch(seed: int) -> torch.Tensor:
-        dm = make_dm(root, augment=True, num_workers=1, seed=seed)
-        dm.setup("fit")
-        return next(iter(dm.train_dataloader()))["img"]
+def _train_epoch(root, seed: int, workers: int = 2, epoch: int | None = None) -> tuple[list[str], list[torch.Tensor]]:
+    """One epoch of the train loader the DataModule builds (grid mask on every input, no
+    photometric distortion): the tokens in loader order and each batch's ``img``. ``epoch``:
+    announced to the loader's sampler as Lightning does at an epoch start (``set_epoch``)."""
+    dm = make_dm(root, augment=True, photometric_distortion=False, grid_mask_prob=1.0, num_workers=workers, seed=seed)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    if epoch is not None:
+        loader.sampler.set_epoch(epoch)
+    tokens, imgs = [], []
+    for batch in loader:
+        tokens += list(batch["token"])
+        imgs.append(batch["img"])
+    return tokens, imgs
 
-    torch.testing.assert_close(first_batch(5), first_batch(5), atol=0, rtol=0)
+
+def _by_token(tokens: list[str], imgs: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+    return dict(zip(tokens, (x for img in imgs for x in img)))
+
+
+def _differ(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> int:
+    """How many samples of ``a`` look different in ``b`` (the same tokens)."""
+    assert sorted(a) == sorted(b)
+    return sum(not torch.equal(a[t], b[t]) for t in a)
+
+
+def test_worker_augmentation_follows_the_loader_seed(root):
+    """With 2 loader workers: one seed twice gives the same batches bit for bit; two seeds give
+    every sample other augmentations, compared both by sample and by position in the epoch (so
+    a seed that changed only the order would fail); the workers draw their own masks; a sample's
+    augmentation is the same with 0 workers (it is a function of the seed, the epoch and the sample,
+    not of the worker that loads it) and changes with the epoch. Masks are where the flat camera
+    colours are 0."""
+    tokens, imgs = _train_epoch(root, 5)
+    again_tokens, again = _train_epoch(root, 5)
+    assert again_tokens == tokens and len(imgs) >= 3
+    for a, b in zip(imgs, again):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    masks = [(img == 0).flatten(1) for img in imgs]  # [B, V*3*H*W] per batch
+    assert all(m.any(1).all() and not m.all(1).any() for m in masks)  # every input has a grid mask
+    other_tokens, other = _train_epoch(root, 6)
+    other_masks = [(img == 0).flatten(1) for img in other]
+    by_position = [not torch.equal(m[j], o[j]) for m, o in zip(masks, other_masks) for j in range(m.shape[0])]
+    assert sum(by_position) >= len(by_position) - 1, by_position  # one equal by chance at most
+    mine = _by_token(tokens, imgs)
+    assert _differ(mine, _by_token(other_tokens, other)) >= len(tokens) - 1
+    assert not torch.equal(masks[0], masks[1][: masks[0].shape[0]])  # batches 0 and 1: the two workers
+    assert _differ(mine, _by_token(*_train_epoch(root, 5, workers=0))) == 0
+    assert _differ(mine, _by_token(*_train_epoch(root, 5, epoch=1))) >= len(tokens) - 1

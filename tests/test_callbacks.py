@@ -265,9 +265,92 @@ def test_competition_holdout_scores_in_eval_mode_and_ignore_training_batches():
     assert comp.wins == {"il": 1, "rl": 0}
     for k, v in m.actors["il"].state_dict().items():  # the winner is untouched
         assert torch.equal(v, before["il"][k]), k
-    # the exchange's effect is measured on the same held-out scenes (the fake planner plans from the
-    # batch, not the weights, so here the scores after equal the scores before)
-    assert last["score_il_after"] == pytest.approx(expect["il"]) and last["exchanged"]
+    assert last["exchanged"]  # what the exchange does to the scores: test_competition_measures_the_exchanged_weights
+
+
+class PlannerModule(nn.Module):
+    """The competition's surface of CoIRLModule around a real tiny :class:`~coirl.model.planner.Planner`:
+    two camera actors with their own random weights and mask ``"none"``, so that an actor's mean
+    plan reads only the shared encoder, the exchanged modules and its ``anchor`` (set to 3.5 m
+    forward per step in both, where the release score tells the actors apart)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from coirl.model.planner import Planner
+        from coirl.rewards import RewardConfig
+
+        torch.manual_seed(0)
+        self.planner = Planner({"il": "none", "rl": "none"}, stochastic=("rl",), backbone="small_cnn",
+                               small_cnn_channels=(8, 16), embed_dims=16, num_heads=2, ffn_dims=32, dropout=0.0,
+                               queries_per_view=1, depth_bins=4)
+        self.actors = self.planner.actors
+        with torch.no_grad():
+            for actor in self.actors.values():
+                actor.anchor[..., 1] = 3.5
+        self.reward_cfg = RewardConfig()
+        self.hparams = {"strategy": "decoupled"}
+        self.logged: dict = {}
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device("cpu")
+
+    def log_dict(self, d, **kw) -> None:
+        self.logged.update(d)
+
+
+def _heldout_score(planner: nn.Module, actor: str, batches: list[dict], k: int) -> float:
+    """``k`` x the mean over the held-out samples of the release score of ``actor``'s mean plan,
+    the actor run directly (not through the callback)."""
+    from coirl.callbacks.competition_score import competition_score
+
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for b in batches:
+            mu = planner.perceive_all(b["img"], b["lidar2img"], b["ego_fut_cmd"], actors=[actor])[actor]["mu"]
+            total += float(competition_score(mu, b, kind="release").sum())
+            n += mu.shape[0]
+    return k * total / n
+
+
+@pytest.mark.parametrize("max_gap, action", [(1e-6, "replace"), (1e9, "merge")])
+def test_competition_measures_the_exchanged_weights(max_gap, action):
+    """Real actors, a real exchange: the held-out scores after it (``measure_exchange``) are those
+    of the exchanged weights, computed here by exchanging a copy of the planner by hand. After a
+    replacement the loser plans as the winner did, so it scores the winner's score, not its own."""
+    from tests.batch_factory import make_batch
+
+    m = PlannerModule().train()
+    batches = [make_batch(B=3, seed=11), make_batch(B=2, seed=12)]
+    k = 10
+    before = {name: _heldout_score(m.planner.eval(), name, batches, k) for name in ("il", "rl")}
+    m.train()
+    winner = max(before, key=before.get)
+    loser = "rl" if winner == "il" else "il"
+    assert abs(before[winner] - before[loser]) > 0.02 * k  # the actors plan differently
+    # the expected loser: the release's modules of the winner copied (replace) or averaged (merge) into it
+    expected = copy.deepcopy(m.planner)
+    win_sd, lose_sd = m.actors[winner].state_dict(), m.actors[loser].state_dict()
+    swapped = {key: (win_sd[key] if action == "replace" else 0.5 * lose_sd[key] + 0.5 * win_sd[key])
+               for key in lose_sd if key.split(".")[0] in {"waypoint_queries", "waypoint_decoder", "planning_head"}
+               or key.startswith(("latent.view_queries", "latent.view_decoders.", "latent.position_encoder."))}
+    assert any(key.startswith("latent.") for key in swapped) and "waypoint_queries" in swapped
+    expected.actors[loser].load_state_dict({**lose_sd, **swapped})
+    after = {winner: before[winner], loser: _heldout_score(expected.eval(), loser, batches, k)}
+
+    trainer = FakeTrainer(batches, m)
+    comp = Competition(every_n_steps=k, min_gap=0.0, max_gap=max_gap, p=0.5, score_on="holdout", measure_exchange=True)
+    comp.setup(trainer, m, "fit")
+    trainer.global_step = k
+    comp.on_train_batch_end(trainer, m, {"plans": {}}, batches[0], 0)
+    row = comp.history[-1]
+    assert (row["action"], row["winner"], row["exchanged"]) == (action, winner, True)
+    assert (row["score_il"], row["score_rl"]) == (pytest.approx(before["il"], rel=1e-6), pytest.approx(before["rl"], rel=1e-6))
+    assert row[f"score_{winner}_after"] == pytest.approx(after[winner], rel=1e-6)
+    assert row[f"score_{loser}_after"] == pytest.approx(after[loser], rel=1e-6)
+    assert row[f"score_{loser}_after"] != pytest.approx(before[loser], rel=1e-3)  # the exchange moved the loser's score
+    if action == "replace":
+        assert row[f"score_{loser}_after"] == pytest.approx(before[winner], rel=1e-6)
 
 
 def test_competition_holdout_needs_holdout_scenes():

@@ -3,6 +3,9 @@ batches, and each switch changing what it claims."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
@@ -52,14 +55,114 @@ def test_world_model_error_reads_without_drawing_random_numbers():
     assert err.item() == pytest.approx(want.item())
 
 
-def test_the_instruments_are_in_the_iterations_diagnostics():
+def _corr_numpy(returns: torch.Tensor, advantage: torch.Tensor) -> float:
+    """The mean over groups ``[B, K, G]`` where both vary of numpy's Pearson correlation."""
+    r, a = returns.double().numpy(), advantage.double().numpy()
+    corrs = [np.corrcoef(r[b, k], a[b, k])[0, 1] for b in range(r.shape[0]) for k in range(r.shape[1])
+             if r[b, k].std(ddof=1) > 1e-6 and a[b, k].std(ddof=1) > 1e-6]
+    assert corrs, "no group varies: the correlation is undefined"
+    return float(np.mean(corrs))
+
+
+def test_critic_signal_correlation_is_pearsons():
+    g = torch.Generator().manual_seed(0)
+    returns = torch.rand(2, 3, 8, generator=g)
+    advantage = 0.7 * returns + 0.3 * torch.rand(2, 3, 8, generator=g)  # correlated, not exactly
+    returns[1, 2] = 0.5  # a group without spread is left out
+    want = _corr_numpy(returns, advantage)
+    assert 0.5 < want < 0.99
+    got = instruments.critic_signal(returns, torch.zeros_like(returns), 0.5, advantage)["adv_corr_pggs"]
+    assert got.item() == pytest.approx(want, abs=1e-5)
+
+
+INSTRUMENTS = (*(f"vref_std_step{i}" for i in range(1, 7)), *(f"return_std_step{i}" for i in range(1, 7)),
+               "adv_corr_pggs", *(f"collision_signal_step{i}" for i in range(1, 7)), "sigma_floor_share",
+               "wm_error_il", "wm_error_rl")
+
+
+def test_the_instruments_are_in_the_iterations_diagnostics(monkeypatch):
+    """Every instrument is in the iteration's diagnostics, finite, and equal to a value computed
+    here: the correlation with numpy on the advantages and returns the critic's instrument was
+    given, the collision signal by counting the rollout's groups, the sigma floor share on a batch
+    built so that 3 samples of 4 sit at the floor.
+
+    The batch: every expert drives 3 m per step and so does the RL actor's anchor, so that every
+    group's returns vary well above the z-score's eps (1e-6; groups whose return std is within
+    a few eps have their correlation shrunk towards 0, so there the instrument is not Pearson's);
+    the reference critic is scaled so that gamma V_ref(s'_hat) varies as much as the returns
+    (the correlation is then about 0.4, not 1); a car 2 m right of sample 3's path at 6 m ahead."""
+    from coirl import objective
+
+    seen: dict[str, torch.Tensor] = {}
+    critic_signal, compute = instruments.critic_signal, objective.compute_rewards
+
+    def spy_critic(returns, v_ref_next, gamma, advantage):
+        seen["returns"], seen["advantage"] = returns.detach().clone(), advantage.detach().clone()
+        return critic_signal(returns, v_ref_next, gamma, advantage)
+
+    def spy_rewards(traj, batch, cfg=None):
+        out = compute(traj, batch, cfg)
+        seen["collision"] = out["collision"].detach().clone()  # [B, K x G, n]
+        return out
+
+    monkeypatch.setattr(instruments, "critic_signal", spy_critic)
+    monkeypatch.setattr(objective, "compute_rewards", spy_rewards)
     m = tiny_module()
+    b = make_batch(B=4)
+    b["ego_fut_cmd"] = torch.nn.functional.one_hot(torch.tensor([0, 0, 0, 2]), 3).float()
+    b["ego_fut_trajs"][:] = torch.tensor([0.0, 3.0])
+    b["agent_fut_boxes"][3, 0] = torch.tensor([2.0, 6.0, 4.5, 1.9, math.pi / 2])  # beside sample 3's path
+    with torch.no_grad():  # the RL sigma: command 0 far below the floor (0.2), command 2 at softplus(1) = 1.31
+        m.actors["rl"].anchor[..., 1] = 3.0
+        m.reference_critic.value_head[-1].weight.mul_(5000.0)
+        head = m.actors["rl"].stochastic_head[-1]
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([-20.0, 0.0, 1.0]))
     torch.manual_seed(0)
-    _, diag, _ = m.losses(make_batch(), 0)
-    for key in ("vref_std_step1", "return_std_step6", "adv_corr_pggs", "collision_signal_step3",
-                "sigma_floor_share", "wm_error_il", "wm_error_rl"):
-        assert key in diag and torch.isfinite(diag[key]) or key == "adv_corr_pggs", key
-    assert 0.0 <= diag["sigma_floor_share"].item() <= 1.0 and diag["wm_error_il"].item() > 0
+    _, diag, _ = m.losses(b, 0)
+    missing = [k for k in INSTRUMENTS if k not in diag]
+    assert not missing, f"instruments missing from the diagnostics: {missing}"
+    assert all(torch.isfinite(diag[k]) for k in INSTRUMENTS), {k: diag[k].item() for k in INSTRUMENTS}
+    assert diag["sigma_floor_share"].item() == 0.75  # 18 of the 24 (sample, step) sigmas
+    assert seen["returns"].std(-1).min() > 1e-3  # every group varies: the correlation is Pearson's
+    corr = _corr_numpy(seen["returns"], seen["advantage"])
+    assert 0.2 < corr < 0.8 and diag["adv_corr_pggs"].item() == pytest.approx(corr, abs=1e-4)
+    assert diag["advantage_abs"].item() == pytest.approx(seen["advantage"].abs().mean().item())  # the actor's advantage
+    collided = (seen["collision"].reshape(4, 6, -1, 6) < 1.0).any(-1)  # [B, K, G]: the sample collides at some step
+    G = collided.shape[-1]
+    counts = [sum(0 < int(collided[s, k].sum()) < G for s in range(4)) for k in range(6)]  # mixed groups per step
+    assert [diag[f"collision_signal_step{k + 1}"].item() for k in range(6)] == [c / 4 for c in counts]
+    assert any(counts) and not all(counts)  # the constructed car makes some groups mixed, not all
+    assert diag["wm_error_il"].item() > 0 and diag["wm_error_rl"].item() > 0
+
+
+@pytest.mark.parametrize("method", ["adcgs", "pggs", "cql"])
+def test_the_actor_term_follows_the_advantage_computed_here(method):
+    """L_act = -mean(A log pi) with A computed here from the rollout: the z-scored returns (PGGS),
+    R + gamma V_ref(WM(s, a)) - V(s) (ADCGS) or Q(s, a) (CQL). Catches a flipped advantage
+    anywhere between the advantage and the actor loss: before this test, negating the advantage
+    handed to the ADCGS, PGGS or CQL actor loss in coirl/objective.py passed every RL test."""
+    from coirl import objective
+
+    m = tiny_module(rl_method=method)
+    b = make_batch()
+    cur = m.planner.perceive_all(b["img"], b["lidar2img"], b["ego_fut_cmd"])["rl"]
+    torch.manual_seed(3)
+    ro, _, _ = objective.rollout(m.planner, m.nets, b, cur, m.reward_cfg, m.hparams)
+    terms, _, advantage = objective.RL_METHODS[method](m.nets, ro, b, m.reward_cfg, m.hparams)
+    B, K, G = ro.returns.shape
+    with torch.no_grad():
+        if method == "pggs":
+            value = ro.returns
+        elif method == "adcgs":
+            s = ro.state
+            v_next = m.nets.reference_critic(m.nets.world_model(s[:, None, None].expand(B, K, G, *s.shape[1:]), ro.actions))
+            value = ro.returns + m.hparams["gamma"] * v_next - m.nets.critic(s)[:, None, None]
+        else:
+            value = objective.q_value(m.nets, ro.state, ro.actions.flatten(1, 2)).reshape(B, K, G)
+    want = (value - value.mean(-1, keepdim=True)) / (value.std(-1, unbiased=False, keepdim=True) + 1e-6)
+    torch.testing.assert_close(advantage, want, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(terms["act"], -(want * ro.logp).mean(), atol=1e-5, rtol=1e-4)
 
 
 def test_sigma_offset_keeps_a_gradient_at_the_floor():

@@ -276,14 +276,68 @@ def test_sim_cv_writes_table_json_and_gifs(tiny_world, tmp_path, capsys):
         [summary["per_scene"][s]["pdms"] for s in summary["scenes"]], abs=1e-6)
 
 
-def test_sim_model_runs_the_checkpoints_deployed_actor(tiny_world, tiny_ckpt, tmp_path, capsys):
-    ckpt, _ = tiny_ckpt
-    out = tmp_path / "model"
-    _sim(tiny_world, "--ckpt_path", str(ckpt), "--scenes", "scene-0004", "--out", str(out), "--no-gif")
-    assert "planner model (il actor" in capsys.readouterr().out
+@pytest.fixture(scope="module")
+def two_actor_ckpts(tiny_world, tmp_path_factory):
+    """One untrained CoIRL module (strategy decoupled: an IL and an RL actor, each its own random
+    weights; one past frame and the ground motion, as tiny_ckpt) saved twice as ``coirl fit``
+    writes it, once with ``model.deploy_actor: il`` and once with ``rl``; and the module itself."""
+    import lightning
+
+    from tests.test_module import tiny_module
+
+    m = tiny_module(il_mask="none", num_past_frames=1, motion="ground").eval()
+    assert sorted(m.actors) == ["il", "rl"]
+    data = {"dataroot": str(tiny_world), "version": "v1.0-synth", "image_size": [64, 36], "crop_top": 0,
+            "num_past_frames": 1, "normalize_mean": [0.485, 0.456, 0.406], "normalize_std": [0.229, 0.224, 0.225]}
+    d = tmp_path_factory.mktemp("sim_two_actors")
+    paths = {}
+    for actor in ("il", "rl"):
+        paths[actor] = d / f"deploy_{actor}.ckpt"
+        torch.save({"state_dict": m.state_dict(), "hyper_parameters": {**dict(m.hparams), "deploy_actor": actor},
+                    "datamodule_hyper_parameters": data, "pytorch-lightning_version": lightning.__version__},
+                   paths[actor])
+    return paths, m
+
+
+@pytest.mark.parametrize("deploy", ["il", "rl"])
+def test_sim_model_runs_the_configured_actor_of_a_two_actor_checkpoint(tiny_world, two_actor_ckpts, tmp_path, capsys,
+                                                                       monkeypatch, deploy):
+    """Every plan the closed loop drives is the configured actor's own plan on the tick's batch,
+    computed here with the saved module, and not the other actor's; the scene record holds it."""
+    import coirl.sim.cli as sim_cli
+
+    paths, module = two_actor_ckpts
+    other = "rl" if deploy == "il" else "il"
+    seen: list[tuple[dict, np.ndarray]] = []
+    model_planner = sim_cli.model_planner
+
+    def recording(m):
+        p = model_planner(m)
+
+        def fn(ctx):
+            out = p.fn(ctx)
+            seen.append((ctx["batch"], out))
+            return out
+
+        return Planner(p.name, fn, p.needs_images, p.replay)
+
+    monkeypatch.setattr(sim_cli, "model_planner", recording)
+    out = tmp_path / deploy
+    _sim(tiny_world, "--ckpt_path", str(paths[deploy]), "--scenes", "scene-0004", "--out", str(out), "--no-gif")
+    assert f"planner model ({deploy} actor" in capsys.readouterr().out
     rec = json.loads((out / "scene-0004.json").read_text())
-    plans = np.array([t["plan_global_lidar"] for t in rec["ticks"]])
-    assert plans.shape == (7, 7, 2) and np.isfinite(plans).all()
+    assert len(seen) == len(rec["ticks"]) == 7
+    for batch, plan in seen:
+        with torch.no_grad():
+            direct = module.planner.perceive_all(batch["img"], batch["lidar2img"], batch["ego_fut_cmd"],
+                                                 batch.get("img_past"), batch.get("ego_his_trajs"))
+        np.testing.assert_allclose(plan, direct[deploy]["mu"][0].double().numpy(), rtol=0, atol=1e-5)
+        assert np.abs(plan - direct[other]["mu"][0].double().numpy()).max() > 0.05  # the actors plan differently
+    # the recorded global plans are the driven plans (a rigid motion keeps each step's length)
+    pts = np.array([t["plan_global_lidar"] for t in rec["ticks"]])
+    assert pts.shape == (7, 7, 2)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(pts, axis=1), axis=-1),
+                               np.array([np.linalg.norm(p, axis=-1) for _, p in seen]), rtol=0, atol=1e-4)
     assert 0.0 <= rec["metrics"]["pdms"] <= 1.0 and rec["timing_s"]["planner"] > 0
 
 
