@@ -243,3 +243,15 @@ def test_exchanging_the_decision_path_leaves_two_identical_planners():
         with torch.no_grad():
             plans = m.planner.plan_batch(b)
         assert torch.equal(plans["il"], plans["rl"]) == same
+
+
+def test_advantage_correlation_is_pearsons_also_for_small_spreads():
+    """Groups whose returns vary by about 1e-5 still give Pearson's correlation (the z-score's
+    eps of 1e-6 once pulled such a group's value towards 0: -0.83 for an exact -1)."""
+    from coirl.rl.instruments import critic_signal
+
+    g = torch.Generator().manual_seed(0)
+    returns = 1.0 + 1e-5 * torch.randn(3, 1, 8, generator=g, dtype=torch.float64)
+    advantage = -2.0 * returns + 0.5  # perfectly anti-correlated in every group
+    out = critic_signal(returns, torch.zeros_like(returns), 0.5, advantage)
+    assert float(out["adv_corr_pggs"]) == pytest.approx(-1.0, abs=1e-9)

@@ -38,9 +38,11 @@ def critic_signal(returns: Tensor, v_ref_next: Tensor, gamma: float, advantage: 
     ADCGS-PGGS advantage correlation (module docstring)."""
     out = _per_step((gamma * v_ref_next).std(-1, unbiased=False).mean(0), "vref_std")
     out.update(_per_step(returns.std(-1, unbiased=False).mean(0), "return_std"))
-    a, b = group_zscore(advantage), group_zscore(returns)  # both z-scored: the correlation is their mean product
+    # Pearson's correlation per group: the mean product of the two z-scores, without the z-score's
+    # eps (it pulled groups whose spread is near 1e-6 towards 0: -0.54 against numpy's -0.80)
+    a, b = group_zscore(advantage, eps=0.0), group_zscore(returns, eps=0.0)
     spread = (returns.std(-1) > 1e-6) & (advantage.std(-1) > 1e-6)  # groups where both vary
-    corr = (a * b).mean(-1)
+    corr = torch.where(spread, (a * b).mean(-1), torch.zeros_like(returns[..., 0]))
     out["adv_corr_pggs"] = corr[spread].mean() if spread.any() else torch.tensor(float("nan"), device=returns.device)
     return out
 
