@@ -86,13 +86,18 @@ class DropPrefixes:
 
 
 class CoIRLCLI(LightningCLI):
-    """LightningCLI with the callback groups, the links, ``--test_after_fit`` and ``--num_threads``."""
+    """LightningCLI with the callback groups, the links, ``--test_after_fit``, ``--num_threads`` and ``--tf32``."""
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--test_after_fit", type=bool, default=False, help="after fit, test the final weights")
         parser.add_argument("--num_threads", type=Optional[int], default=None,
                             help="torch intra-op CPU threads (torch.set_num_threads); null: torch's default, one "
                                  "per core. 1 avoids OpenMP threads spinning against other processes on shared cores")
+        parser.add_argument("--tf32", type=bool, default=False,
+                            help="float32 matmuls and cuDNN convolutions in TF32 on Ampere and later GPUs "
+                                 "(torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32). false: "
+                                 "both in full float32. The release's torch 1.9 had both on by default (its 8-GPU "
+                                 "overlay, configs/coirl_release_8gpu.yaml, sets true); no effect on the CPU")
         for key, callback in CALLBACK_GROUPS.items():
             parser.add_lightning_class_args(callback, key)
         for source, target in LINKS:
@@ -108,11 +113,13 @@ class CoIRLCLI(LightningCLI):
         cfg = self.config[self.config.subcommand] if self.config.get("subcommand") else self.config
         check_inputs(cfg)
         set_threads(cfg.get("num_threads"))
+        set_tf32(bool(cfg.get("tf32")))
 
     def before_instantiate_classes(self) -> None:
         """Without a logger: drop the callbacks that need one (:func:`drop_logger_callbacks`) and
         write the outputs to a named folder, never silently the current one (:func:`output_folder`)."""
         cfg = self.config[self.subcommand]
+        absolute_paths(cfg)
         if self.subcommand == "fit":
             drop_logger_callbacks(cfg.trainer)
         folder, note = output_folder(cfg.trainer, cfg.get("ckpt_path"), self.subcommand)
@@ -123,6 +130,17 @@ class CoIRLCLI(LightningCLI):
         if not cfg.trainer.get("fast_dev_run") and self.subcommand != "fit":  # in the checkpoint's run folder:
             # beside the fit's config.yaml, not over it
             self.save_config_kwargs = {**self.save_config_kwargs, "config_filename": f"{self.subcommand}_config.yaml"}
+
+    def before_fit(self) -> None:
+        """Checkpoints are written atomically (:class:`coirl.checkpoint_io.AtomicCheckpointIO`)
+        unless the config chose its own checkpoint plugin."""
+        from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+        from coirl.checkpoint_io import AtomicCheckpointIO
+
+        strategy = self.trainer.strategy
+        if type(strategy.checkpoint_io) is TorchCheckpointIO:
+            strategy.checkpoint_io = AtomicCheckpointIO()
 
     def after_fit(self) -> None:
         if self.config[self.subcommand].get("test_after_fit"):  # our table only, as `coirl test`
@@ -228,6 +246,17 @@ def output_folder(trainer, ckpt_path: str | None, subcommand: str) -> tuple[str 
                     "--ckpt_path inside a run's checkpoints/ folder to write beside it")
 
 
+def absolute_paths(cfg) -> None:
+    """``--data.dataroot`` and ``--data.cache_dir`` made absolute (from the current folder), so
+    the run's saved ``config.yaml`` names its world: ``coirl test --config runs/.../config.yaml``
+    then reads the same data from any folder instead of synthesising a new world there."""
+    data = cfg.get("data")
+    for key in ("dataroot", "cache_dir"):
+        value = data.get(key) if data is not None else None
+        if isinstance(value, str) and value and "://" not in value:
+            data[key] = os.path.abspath(os.path.expanduser(value))
+
+
 def set_threads(n: int | None) -> None:
     """``--num_threads``: torch's intra-op threads for this process (None: leave torch's default).
 
@@ -242,6 +271,20 @@ def set_threads(n: int | None) -> None:
     import torch
 
     torch.set_num_threads(n)
+
+
+def set_tf32(on: bool) -> None:
+    """``--tf32``: TF32 for float32 matmuls and cuDNN convolutions, both on or both off.
+
+    torch 1.9 (the release's) had both on by default; torch >= 1.12 keeps matmuls in full float32
+    and still allows TF32 in cuDNN, so one flag sets the two together: ``false`` is float32
+    throughout. Set per process from its own command line: every rank that Lightning's ``ddp``
+    launcher, ``torchrun`` or SLURM starts parses it (a ``ddp_spawn`` child would not).
+    """
+    import torch
+
+    torch.backends.cuda.matmul.allow_tf32 = on
+    torch.backends.cudnn.allow_tf32 = on
 
 
 def check_inputs(cfg) -> None:

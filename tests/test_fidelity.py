@@ -190,3 +190,33 @@ def test_presets_name_what_they_are():
     assert (wo_wm["rl_method"], wo_wm["pggs_form"], wo_wm["reward"]["imitation_on"]) == ("pggs", "release", "displacement")
     demo = composed_config("configs/demo.yaml")["model"]  # the demo keeps ours
     assert (demo["query_decoder"], demo["depth_start"], demo["imitation_norm"]) == ("detr", 1.0, "valid")
+
+
+def test_release_presets_train_the_global_batch_of_8():
+    """The release: 8 GPUs x 1 sample, fp32 with TF32, deterministic. coirl_release.yaml: 1 device
+    x 8; its 8-GPU overlay: 8 x 1 with TF32 and deterministic kernels (tests/test_release_batch.py:
+    the same update); the iteration counts stay the release's."""
+    one = composed_config("configs/coirl_release.yaml")
+    eight = composed_config("configs/coirl_release_8gpu.yaml")
+    for cfg in (one, eight):
+        assert cfg["trainer"]["devices"] * cfg["data"]["batch_size"] == 8
+        assert cfg["trainer"]["precision"] == "32-true" and cfg["trainer"]["num_nodes"] == 1
+        assert (cfg["model"]["warmup_steps"], cfg["competition"]["every_n_steps"]) == (500, 100)
+    assert (one["trainer"]["devices"], one["tf32"], one["trainer"]["deterministic"]) == (1, False, False)
+    assert (eight["trainer"]["strategy"], eight["tf32"], eight["trainer"]["deterministic"]) == ("ddp", True, True)
+
+
+def test_tf32_switch_sets_matmul_and_cudnn(tiny_world, tmp_path):
+    """``--tf32 true`` turns both of torch's TF32 flags on (the release's torch 1.9 defaults);
+    without it both are off, whatever they were: float32 throughout."""
+    from coirl.cli import run
+    from tests.conftest import cli_args
+
+    before = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    try:
+        for extra, want in ((("--tf32", "true"), True), ((), False)):
+            torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = not want
+            run(["validate", *cli_args(tiny_world, extra=("--trainer.default_root_dir", str(tmp_path), *extra))])
+            assert (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32) == (want, want)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
