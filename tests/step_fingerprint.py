@@ -1,8 +1,9 @@
 """A fixed-seed training step, summarised: the logged losses and exact sums of every parameter.
 
-The redesign of issue 22 (and any refactor after it) must leave the training path bit for bit
-as it was. ``tests/test_configs.py`` runs one step of every config on the tiny world and compares
-:func:`fingerprint` with ``tests/reference/one_step.json``, written before the move by::
+A refactor must leave the training path as it was: ``tests/test_configs.py`` runs one step of
+every config on the tiny world and compares :func:`fingerprint` with
+``tests/reference/one_step.json`` (within :data:`TOLERANCE` on any machine, to the bit with
+``COIRL_EXACT_REFERENCE=1`` on the machine that wrote it), written by::
 
     python3 -m tests.step_fingerprint --write
 
@@ -20,10 +21,20 @@ from pathlib import Path
 
 
 REFERENCE = Path(__file__).resolve().parent / "reference" / "one_step.json"
-# Loss values and parameter sums agree bit for bit on the machine that wrote the file; another
-# CPU (other BLAS kernels) may differ in the last bits of float32. COIRL_EXACT_REFERENCE=1
-# demands equality to the bit (a refactor checked on the machine that wrote the reference).
-RTOL = 0.0 if os.environ.get("COIRL_EXACT_REFERENCE", "") not in ("", "0") else 1e-5
+# A reference written on another CPU is compared within a stated tolerance, a bit-exact one only
+# where it belongs (the same machine, before and after a refactor: COIRL_EXACT_REFERENCE=1).
+# - Losses (logged before the update): relative 1e-4. Drift across CPU classes measured: 1.0e-5
+#   (issue 29: train/loss 3.2723708 on a 2-core AMD EPYC against 3.2724040 written on an Intel
+#   Xeon with AVX-512); 0 on this project's AMD EPYC (AVX-512) with ATEN_CPU_CAPABILITY avx2 or
+#   default and MKL/oneDNN capped at SSE4 (every loss bit-identical to the Intel file). A changed
+#   equation moves a loss far more (tests/test_fingerprint_tolerance.py: one-line changes to a
+#   loss fail it).
+# - Parameter sums after the step (count, sum, sum of squares, sum of |x|): relative 2e-5. Adam's
+#   first step moves each weight by about lr x sign(gradient), so float drift shows only where a
+#   gradient is within drift of 0 and flips sign (2 lr per flip: 2e-5 of the demo's sum of about
+#   900 is about 10 flips at lr 1e-3); measured drift 5e-9 (law.yaml, the settings above).
+EXACT = os.environ.get("COIRL_EXACT_REFERENCE", "") not in ("", "0")
+TOLERANCE = {"losses": 0.0 if EXACT else 1e-4, "params": 0.0 if EXACT else 2e-5}
 
 
 def fingerprint(cli) -> dict:
@@ -43,15 +54,16 @@ def load_reference() -> dict:
 
 
 def compare(got: dict, want: dict) -> list[str]:
-    """Differences of two fingerprints beyond :data:`RTOL` (empty when they agree)."""
+    """Differences of two fingerprints beyond :data:`TOLERANCE` (empty when they agree)."""
     out = []
     if set(got["losses"]) != set(want["losses"]):
         out.append(f"loss keys {sorted(got['losses'])} != {sorted(want['losses'])}")
     for group in ("losses", "params"):
+        rtol = TOLERANCE[group]
         for k, w in want[group].items():
             g = got[group].get(k)
-            if g is None or not (g == w if RTOL == 0 else math.isclose(g, w, rel_tol=RTOL, abs_tol=RTOL * 1e-3)):
-                out.append(f"{group}.{k}: {g!r} != reference {w!r}")
+            if g is None or not (g == w if rtol == 0 else math.isclose(g, w, rel_tol=rtol, abs_tol=rtol * 1e-3)):
+                out.append(f"{group}.{k}: {g!r} != reference {w!r} (relative tolerance {rtol:g})")
     return out
 
 

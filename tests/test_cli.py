@@ -100,18 +100,28 @@ def test_print_config(tmp_path):
     assert cfg["causal_mask"] == {"il": "inverse", "rl": "inverse"} and "il_mask" not in cfg["model"]
 
 
-def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys):
-    fit = main(["fit", *cli_args(tiny_world, "configs/demo.yaml", extra=(
+def test_checkpoint_then_test_round_trip(tiny_world, tmp_path, capsys, monkeypatch):
+    """fit with a relative dataroot, then ``coirl test --config`` of the run's saved config.yaml
+    from another folder: the saved config names the world absolutely, so the test reads the same
+    world (no new world synthesised into the current folder) and the checkpoint's weights."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    fit = main(["fit", *cli_args(Path(os.path.relpath(tiny_world)), "configs/demo.yaml", extra=(
         "--trainer.fast_dev_run", "0", "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
         "--trainer.val_check_interval", "3", "--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "false",
         "--trainer.logger.init_args.save_dir", str(tmp_path / "runs")))])
     ckpt = Path(fit.trainer.checkpoint_callback.last_model_path)
     assert ckpt.is_file() and fit.trainer.global_step == 3
+    saved = yaml.safe_load((ckpt.parent.parent / "config.yaml").read_text())
+    assert saved["data"]["dataroot"] == str(tiny_world.resolve())
     weights = {k: v.clone() for k, v in fit.model.state_dict().items()}
     out_json = tmp_path / "test.json"
-    test = main(["test", *cli_args(tiny_world, "configs/demo.yaml", extra=(
-        "--trainer.fast_dev_run", "0", "--ckpt_path", str(ckpt), "--model.test_output", str(out_json),
-        "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "test")))])
+    monkeypatch.chdir(tmp_path / "b")
+    test = main(["test", "--config", str(ckpt.parent.parent / "config.yaml"), "--trainer.fast_dev_run", "0",
+                 "--ckpt_path", str(ckpt), "--model.test_output", str(out_json), "--trainer.logger", "false",
+                 "--trainer.default_root_dir", str(tmp_path / "test")])
+    assert Path(test.datamodule.dataroot).resolve() == tiny_world.resolve() and not any((tmp_path / "b").iterdir())
     for k, v in test.model.state_dict().items():
         assert torch.equal(v, weights[k]), k
     printed = capsys.readouterr().out

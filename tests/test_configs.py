@@ -6,6 +6,9 @@ import json
 import os
 from pathlib import Path
 
+import copy
+
+import lightning.pytorch as pl
 import pytest
 import torch
 import yaml
@@ -134,9 +137,44 @@ def _as(value, like):
         tuple(value) if isinstance(value, list) and isinstance(like, tuple) else value
 
 
+class HandCheck(pl.Callback):
+    """Before the one step: the IL actor's plan on the step's batch, from a copy of the planner
+    (batch-norm statistics and the RNG of the real step untouched), and the batch's labels."""
+
+    def __init__(self) -> None:
+        self.plan: list | None = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self.plan is not None or "il" not in pl_module.planner.actors:
+            return
+        with torch.random.fork_rng(), torch.no_grad():
+            mu = copy.deepcopy(pl_module.planner).plan_batch(batch)["il"]
+        self.plan = mu.tolist()
+        self.expert = batch["ego_fut_trajs"].tolist()
+        self.mask = batch["ego_fut_masks"].tolist()
+
+
+def hand_imitation_l1(plan: list, expert: list, mask: list, norm: str) -> float:
+    """L_imi written out (paper s.3.1: the masked L1 of the 6 x 2 displacements): the sum of
+    |plan - expert| over valid steps, divided by the valid entries (``valid``) or all B x 6 x 2
+    (``all``, the release's mmdet L1Loss)."""
+    total, valid, entries = 0.0, 0.0, 0
+    for p_b, e_b, m_b in zip(plan, expert, mask):
+        for p_t, e_t, m_t in zip(p_b, e_b, m_b):
+            for p, e in zip(p_t, e_t):
+                total += abs(p - e) * m_t
+                valid += m_t
+                entries += 1
+    return total / (entries if norm == "all" else max(valid, 1.0))
+
+
 @pytest.mark.parametrize("config", CONFIGS)
 def test_config_runs_one_step(config, tiny_world, tmp_path, capsys):
-    extra = ["--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "false"]
+    """One step of ``config``: its logged L_imi equals :func:`hand_imitation_l1` of the plan (a
+    value checked by hand, independent of the reference file), and the step's fingerprint equals
+    tests/reference/one_step.json within :data:`tests.step_fingerprint.TOLERANCE`."""
+    extra = ["--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "false",
+             "--trainer.callbacks+=tests.test_configs.HandCheck"]
     if config == "configs/ddp.yaml":  # DDP itself is tested with 2 CPU ranks in test_ddp.py
         extra += ["--trainer.accelerator", "cpu", "--trainer.devices", "1", "--trainer.strategy", "auto",
                   "--trainer.precision", "32-true"]
@@ -146,12 +184,21 @@ def test_config_runs_one_step(config, tiny_world, tmp_path, capsys):
     torch.set_num_threads(1)  # the reference was written with one intra-op thread
     try:
         cli = main(["fit", *cli_args(tiny_world, config, extra=tuple(extra))])
-    finally:
+    finally:  # process-wide switches a config may set (the 8-GPU overlay: TF32, deterministic algorithms)
         torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(False)
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = True  # torch's default
     assert cli.trainer.global_step == 1
     assert all(torch.isfinite(p).all() for p in cli.model.parameters())
     assert cli.trainer.callback_metrics, "nothing was logged"
     _took_effect(cli, config, extra)
+    check = next(c for c in cli.trainer.callbacks if isinstance(c, HandCheck))
+    if check.plan is not None:  # every config with an IL actor (pure RL has none)
+        want_imi = hand_imitation_l1(check.plan, check.expert, check.mask, cli.model.hparams.imitation_norm)
+        assert float(cli.trainer.callback_metrics["train/loss_imi"]) == pytest.approx(want_imi, rel=1e-5, abs=1e-7)
+    else:
+        assert "il" not in cli.model.planner.actors
     got = fingerprint(cli)
     out = os.environ.get("COIRL_WRITE_REFERENCE")
     if out:  # python3 -m tests.step_fingerprint --write (serial)
