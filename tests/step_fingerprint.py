@@ -29,12 +29,17 @@ REFERENCE = Path(__file__).resolve().parent / "reference" / "one_step.json"
 #   default and MKL/oneDNN capped at SSE4 (every loss bit-identical to the Intel file). A changed
 #   equation moves a loss far more (tests/test_fingerprint_tolerance.py: one-line changes to a
 #   loss fail it).
-# - Parameter sums after the step (count, sum, sum of squares, sum of |x|): relative 2e-5. Adam's
-#   first step moves each weight by about lr x sign(gradient), so float drift shows only where a
-#   gradient is within drift of 0 and flips sign (2 lr per flip: 2e-5 of the demo's sum of about
-#   900 is about 10 flips at lr 1e-3); measured drift 5e-9 (law.yaml, the settings above).
+# - Parameter sums after the step (sum, sum of squares, sum of |x|; the count exactly): within
+#   FLIP_TOLERANCE x 4 lr absolute (lr: the config's model.lr), plus 1e-7 relative for rounding.
+#   Adam's first step moves each weight by lr x sign(gradient) (bias-corrected m / sqrt(v) = +-1),
+#   so float drift shows only where a gradient is within drift of 0 and flips sign: a flip moves
+#   the sum and the sum of |x| by 2 lr, the sum of squares by 4 lr |x|. Measured drift: 5e-9
+#   relative (law.yaml; the settings above), no flip. A one-line change to a loss's gradient alone
+#   (L_wm reading s_{T-3} detached: every logged loss unchanged) moved law.yaml's sum by 0.0104,
+#   5x the tolerance there (2e-3 at lr 5e-5).
 EXACT = os.environ.get("COIRL_EXACT_REFERENCE", "") not in ("", "0")
-TOLERANCE = {"losses": 0.0 if EXACT else 1e-4, "params": 0.0 if EXACT else 2e-5}
+TOLERANCE = {"losses": 0.0 if EXACT else 1e-4, "params": 0.0 if EXACT else 1e-7}
+FLIP_TOLERANCE = 0 if EXACT else 10  # sign flips of Adam's first step allowed across machines
 
 
 def fingerprint(cli) -> dict:
@@ -53,17 +58,21 @@ def load_reference() -> dict:
     return json.loads(REFERENCE.read_text()) if REFERENCE.is_file() else {}
 
 
-def compare(got: dict, want: dict) -> list[str]:
-    """Differences of two fingerprints beyond :data:`TOLERANCE` (empty when they agree)."""
+def compare(got: dict, want: dict, lr: float = 0.0) -> list[str]:
+    """Differences of two fingerprints beyond :data:`TOLERANCE` (and, for parameter sums,
+    :data:`FLIP_TOLERANCE` sign flips of a first Adam step of learning rate ``lr``); empty when
+    they agree."""
     out = []
     if set(got["losses"]) != set(want["losses"]):
         out.append(f"loss keys {sorted(got['losses'])} != {sorted(want['losses'])}")
     for group in ("losses", "params"):
         rtol = TOLERANCE[group]
+        atol = FLIP_TOLERANCE * 4 * lr if group == "params" else rtol * 1e-3
         for k, w in want[group].items():
             g = got[group].get(k)
-            if g is None or not (g == w if rtol == 0 else math.isclose(g, w, rel_tol=rtol, abs_tol=rtol * 1e-3)):
-                out.append(f"{group}.{k}: {g!r} != reference {w!r} (relative tolerance {rtol:g})")
+            exact = rtol == 0 or k == "count"
+            if g is None or not (g == w if exact else math.isclose(g, w, rel_tol=rtol, abs_tol=atol)):
+                out.append(f"{group}.{k}: {g!r} != reference {w!r} (relative tolerance {rtol:g}, absolute {atol:g})")
     return out
 
 

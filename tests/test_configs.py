@@ -209,4 +209,4 @@ def test_config_runs_one_step(config, tiny_world, tmp_path, capsys):
         return
     want = load_reference().get(config)
     assert want is not None, f"{config}: no reference step in tests/reference/one_step.json"
-    assert compare(got, want) == []
+    assert compare(got, want, lr=float(cli.model.hparams.lr)) == []
