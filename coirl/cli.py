@@ -21,7 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "data": ("coirl.datamodules.cli", "data_main", "synthetic world, cache preparation, long-tail subsets, ceilings"),
     "sim": ("coirl.sim.cli", "sim_main", "closed-loop evaluation of a checkpoint in the synthetic world"),
     "export": ("coirl.export", "export_main", "the deployed planner alone, as an ExportedProgram or ONNX"),
-    "experiments": ("coirl.experiments", "experiments_main", "a plan of configs x seeds -> results JSON and Markdown"),
+    "experiments": ("coirl.experiments.runner", "experiments_main", "a plan of configs x seeds -> results JSON and Markdown"),
 }
 LIGHTNING = ("fit", "validate", "test", "predict")
 

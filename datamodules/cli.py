@@ -63,7 +63,7 @@ def data_main(argv: list[str]) -> None:
 
         print(f"cache written to {prepare(args.dataroot, args.version, args.out, num_workers=args.workers)}")
     elif args.cmd == "ceilings":
-        from coirl.ceilings import ceilings, format_ceilings
+        from coirl.experiments.ceilings import ceilings, format_ceilings
         from coirl.datamodules import NuScenesDataModule
 
         dm = NuScenesDataModule(dataroot=args.dataroot, version=args.version, train_split=args.train_split,

@@ -1,11 +1,11 @@
-"""Predictability ceilings (coirl.ceilings) on hand-built arrays with known answers."""
+"""Predictability ceilings (coirl.experiments.ceilings) on hand-built arrays with known answers."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from coirl.ceilings import ceilings, l2_avg
+from coirl.experiments.ceilings import ceilings, l2_avg
 
 
 def _arrays():

@@ -11,9 +11,18 @@ runs:
   - {name: demo release decoders, config: configs/demo.yaml, args: [--model.query_decoder, release], seeds: [0, 1, 2]}
 baselines:
   demo: [demo release decoders]
+caveats:
+  - Every figure in this document predates the data-order change of issue 29 (a sampler whose training
+    order is a function of (seed, epoch)); a rerun of this plan on the current code trains on another
+    order and will not give these figures.
 notes: |
   Machine and code: the project's 2-core Intel Xeon (KVM) machine of 2026-12-18, two runs at a
   time with --num_threads 1, training code bc4f3c6 (2129c12 after it changed only config
-  comments). The demo's IL actor beats constant velocity (2.293 m) on all five seeds; the
-  release's decoders are 0.125 m worse than ours over seeds 0-2 (beyond both seed spreads), so
-  the demo keeps ours (docs/demo.md).
+  comments). The demo's IL actor beats constant velocity (2.293 m) on each of the five seeds.
+
+  The release's decoders: over seeds 0-2 their IL actor's L2 avg is higher than ours by 0.125 m
+  (2.005 against 1.880; on each seed, and each of their seeds above each of ours: p = 0.100, the
+  smallest the exact test gives for three seeds against three). Against all five of ours it is
+  higher by 0.104 m (p = 0.143, Holm-adjusted 0.571: the table below). Neither is significant.
+  The demo keeps ours (docs/demo.md): it was already the demo's form, and the release's form
+  was worse on every seed it ran, which is not a significant difference but no reason to switch.

@@ -35,6 +35,10 @@ ablations:  # the full row against the ablated one, both actors
 baselines:  # each row's actors against the baseline's IL actor of the same setting
   LAW: [LAW inv. AR, CoIRL-AD, CoIRL-AD l2-holdout comp, CoIRL-AD w/o comp, CoIRL-AD w/o wm, CoIRL-AD pg release]
   LAW cross-city: [CoIRL-AD cross-city]
+caveats:
+  - Every figure in this document predates the data-order change of issue 29 (a sampler whose training
+    order is a function of (seed, epoch)); a rerun of this plan on the current code trains on another
+    order and will not give these figures.
 notes: |
   Stale: these runs used training code 2b42d49 (2026-12-16). Since then the training path
   changed (the redesign, the fidelity switches of issue 23, per-iteration RNG seeding for exact
@@ -60,7 +64,8 @@ notes: |
   ("LAW inv. AR") loses about as much as CoIRL-AD trails LAW (see the ablations), as the paper
   itself reports for pure IL (its causality table: inv. AR degrades the IL baseline). Against
   that same IL actor, the RL actor and the competition change little; the Ablations section
-  gives the verdicts.
+  gives the verdicts. With three seeds a row none of these differences is significant (the
+  Verdicts section): they are the measured directions that suggest this reading, not a test of it.
 
   The competition at the paper's settings (the release's score on the training batches, k =
   100, thresholds 1 / 10) acted at most comparisons, and the IL actor won all but one of those

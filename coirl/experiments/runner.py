@@ -1,22 +1,10 @@
-"""Experiment runner: train and test a list of configs over seeds, write results JSON,
-``results.md`` and PNG plots (:mod:`coirl.experiments_report`: the paper's table format, mean +-
-std over seeds, convergence, the competition's decisions, the paper's claims with a verdict).
+"""Experiment runner: train and test a plan's configs over seeds, write results JSON,
+``results.md`` and PNG plots (:mod:`coirl.experiments.report`, the sections the plan declares).
 
     coirl experiments --plan configs/experiments/paper.yaml --out docs
 
-A plan (YAML)::
-
-    dataroot: data/synth-demo         # created with the preset below if missing
-    preset: demo
-    seeds: [0, 1]
-    common: [configs/experiments/demo_cpu.yaml]       # overlays applied to every run
-    runs:
-      - {name: LAW, config: configs/law.yaml}
-      - {name: CoIRL-AD, config: configs/coirl.yaml}
-    longtail: {baseline: LAW, model: CoIRL-AD}      # optional: long-tail L2 / collision rows
-
-Every run is ``coirl fit`` + test in this process; its test JSON, diagnostics and
-competition history are read back from its log directory. ``results.json`` is rewritten after
+The plan's fields: :mod:`coirl.experiments.plan`. Every run is ``coirl fit`` + test in this
+process; its test JSON, diagnostics and competition history are read back from its log directory. ``results.json`` is rewritten after
 every run, and a rerun of the plan keeps the (run, seed) results already there whose settings
 match (:func:`run_spec`), so an interrupted plan continues where it stopped (``--fresh``: all).
 """
@@ -32,39 +20,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from coirl.config import UserError
 from coirl.atomic import atomic_write_text
-from coirl.experiments_report import render_markdown, write_plots
-from coirl.rl_report import sections as rl_sections
-
-
-def load_plan(path: str) -> dict[str, Any]:
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"experiment plan not found: {path}")
-    plan = yaml.safe_load(p.read_text()) or {}
-    for key in ("dataroot", "seeds", "runs"):
-        if key not in plan:
-            raise UserError(f"{path}: missing field {key!r}")
-    names = [r.get("name") for r in plan["runs"]]
-    if len(set(names)) != len(names) or None in names:
-        raise UserError(f"{path}: every run needs a unique 'name'")
-    for r in plan["runs"]:
-        if "seeds" in r and not set(r["seeds"]) <= set(plan["seeds"]):
-            raise UserError(f"{path}: run {r['name']!r}: seeds {r['seeds']} must be among the plan's {plan['seeds']}")
-    tw = plan.get("test_world")
-    if tw is not None and (not isinstance(tw, dict) or "dataroot" not in tw):
-        raise UserError(f"{path}: test_world needs a dataroot (a world the training never sees)")
-    if tw is not None and Path(tw["dataroot"]).resolve() == Path(plan["dataroot"]).resolve():
-        raise UserError(f"{path}: test_world.dataroot is the training world {plan['dataroot']}: it must be another")
-    return plan
-
-
-def plan_jobs(plan: dict) -> list[tuple[int, dict]]:
-    """The plan's (seed, run) jobs, seed-major; a run with its own ``seeds`` runs only those."""
-    return [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
+from coirl.config import UserError
+from coirl.experiments.plan import REPORT_KEYS, load_plan, plan_jobs, run_spec
+from coirl.experiments.plots import write_plots
+from coirl.experiments.report import render_markdown
 
 
 def _slug(name: str) -> str:
@@ -123,15 +83,17 @@ def _test_world_data(plan: dict) -> list[str]:
 
 
 def test_on_world(plan: dict, run: dict, res: dict, run_dir: Path, extra: list[str]) -> dict:
-    """Open loop on the plan's test world (never used for a choice): the test table's summary."""
+    """Open loop on the plan's test world (which choices read it is the plan's ``choices``): the
+    test table's summary."""
     out = run_dir / "test_world.json"
     _test_checkpoint(plan, run, res["ckpt"], out, [*_test_world_data(plan), *_test_extra(extra)])
     return json.loads(out.read_text())["summary"]
 
 
 def _test_extra(extra: list[str]) -> list[str]:
-    """The plan's extra options that still apply to a test run (the trainer's test limits)."""
-    keep, out = ("--trainer.limit_test_batches",), []
+    """The plan's extra options that still apply to a test run (the trainer's test limits), so
+    that the test world is scored on as many batches as the training world's test table."""
+    keep, out = ("--trainer.limit_test_batches", "--trainer.fast_dev_run"), []
     for i, a in enumerate(extra[:-1]):
         if a in keep:
             out += [a, extra[i + 1]]
@@ -178,8 +140,9 @@ def val_curves(log_dir: Path) -> dict[str, list[list[float]]]:
             for actor, tag in VAL_CURVE_TAGS.items() if tag in tags}
 
 
-TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments.py", ":!coirl/experiments_report.py",
-                 ":!coirl/rl_report.py", ":!configs/experiments")
+# the lab's tools are not training code: this package, its files before it was one, the plans
+TRAINING_PATH = ("coirl", "callbacks", "datamodules", "configs", ":!coirl/experiments", ":!coirl/experiments.py",
+                 ":!coirl/experiments_report.py", ":!coirl/rl_report.py", ":!coirl/ceilings.py", ":!configs/experiments")
 
 
 def code_commit() -> str:
@@ -189,7 +152,7 @@ def code_commit() -> str:
     docs or the tests do not change it, so the runs of a resumed plan compare."""
     import subprocess
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     try:
         head = subprocess.run(["git", "log", "-1", "--format=%h", "--abbrev=12", "--", *TRAINING_PATH], cwd=root,
                               capture_output=True, text=True, check=True).stdout.strip()
@@ -227,13 +190,6 @@ def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> 
     run = next(r for r in plan["runs"] if r["name"] == res["name"])
     _test_checkpoint(plan, run, res["ckpt"], test_json, ["--data.dataroot", plan["dataroot"], "--data.token_file", tokens])
     return json.loads(test_json.read_text())["summary"]
-
-
-def run_spec(plan: dict, run: dict, seed: int, extra: list[str]) -> dict[str, Any]:
-    """What decides a (run, seed)'s result: a finished run with the same spec is not run again."""
-    keys = ("name", "config", "overlays", "args")
-    return {"run": {k: run.get(k) for k in keys}, "seed": seed, "dataroot": plan["dataroot"],
-            "preset": plan.get("preset", "bench"), "common": list(plan.get("common", [])), "extra": list(extra)}
 
 
 def _finished(out_dir: Path) -> list[dict]:
@@ -325,14 +281,14 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)
-    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots, rl_sections(doc)))
+    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
     return doc
 
 
-# ------------------------------------------------------------------------ report
 def render(out: str) -> None:
     """Re-render ``<out>/results.md`` and the plots from ``<out>/results.json`` (no training),
-    taking the notes and the comparisons (claims, ablations, baselines) from the plan file as it is now."""
+    taking what the document says (:data:`coirl.experiments.plan.REPORT_KEYS`: its sections, comparisons,
+    choices, caveats and notes) from the plan file as it is now."""
     out_dir = Path(out)
     doc = json.loads((out_dir / "results.json").read_text())
     if not doc.get("complete", True):  # an interrupted plan: render what has finished
@@ -347,10 +303,11 @@ def render(out: str) -> None:
         doc.setdefault("machine", machine() + " (read when rendering)")
     if Path(doc["plan_file"]).is_file():  # the hand-written parts of the plan as they are now
         current = load_plan(doc["plan_file"])
-        for key in ("notes", "claims", "ablations", "baselines"):
+        for key in REPORT_KEYS:
             doc["plan"][key] = current.get(key)
+        doc["plan"].pop("rl_report", None)  # the old form of sections and comparisons
     plots = write_plots(doc["results"], out_dir)
-    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots, rl_sections(doc)))
+    atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
 
 
 def experiments_main(argv: list[str]) -> None:
