@@ -5,7 +5,11 @@ median step time of each, a profile of one CoIRL-AD step (backbone, world-model
 imagination, critic, rewards) and the deployed-planner latency ratio.
 Paper: 2.0 (Table "Training time"); target: at most 1.3.
 
-    python benchmarks/step_time.py [--sizes demo paper] [--steps 5]
+    python benchmarks/step_time.py [--sizes demo paper] [--steps 5] [--perceptions cameras privileged blind]
+
+``--perceptions``: also time LAW and CoIRL-AD with ``model.perception`` privileged / blind (no
+image backbone; docs/perception.md) in the same interleaved rounds, each beside the camera path
+of the same size (``x cameras``: how many times faster its step is).
 
 On CPU the paper config runs at a reduced image size (--paper-image WxH,
 default 320x192): stated in the output. Last line: ``step_time_ratio_<last size>: <value>``.
@@ -70,11 +74,39 @@ def one_step(m: CoIRLModule, opts: list[torch.optim.Optimizer], batch: dict) -> 
     sync()
 
 
-def build(kind: str, size: dict) -> tuple[CoIRLModule, list]:
+def build(kind: str, size: dict, perception: str = "cameras") -> tuple[CoIRLModule, list]:
     torch.manual_seed(0)
-    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", **size).to(DEVICE)
+    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", perception=perception, **size).to(DEVICE)
     opts, _ = m.configure_optimizers()
     return m, opts
+
+
+PRIVILEGED_PREV = ("agent_boxes", "agent_fut_boxes", "agent_fut_masks", "agent_cls", "agent_valid", "drivable_bev")
+
+
+def with_prev_frame(batch: dict) -> dict:
+    """``batch`` (tests/batch_factory: one frame's agents and map) with them copied as frame
+    T-3's, the ``_prev`` keys privileged perception reads there (same sizes, so the same cost)."""
+    return {**batch, **{f"{k}_prev": batch[k].clone() for k in PRIVILEGED_PREV}}
+
+
+def step_times(size: dict, batch: dict, perceptions: list[str], steps: int) -> dict[tuple[str, str], float]:
+    """Median seconds of one training step of LAW and CoIRL-AD per perception, ``{(perception,
+    kind): s}``: every model built, warmed up once, then ``steps`` rounds of one step each, interleaved.
+    On CPU at one intra-op thread, in CPU seconds (``time.process_time``): the step's time on an
+    idle core, whatever the load of other processes; on CUDA wall seconds."""
+    clock = time.perf_counter if DEVICE.type == "cuda" else time.process_time
+    models = {(p, k): build(k, size, p) for p in dict.fromkeys(["cameras", *perceptions]) for k in ("law", "coirl")}
+    times: dict[tuple[str, str], list[float]] = {key: [] for key in models}
+    with threads(1 if DEVICE.type == "cpu" else None):
+        for m, o in models.values():
+            one_step(m, o, batch)  # warm-up
+        for _ in range(steps):
+            for key, (m, o) in models.items():
+                t0 = clock()
+                one_step(m, o, batch)
+                times[key].append(clock() - t0)
+    return {key: statistics.median(v) for key, v in times.items()}
 
 
 def profile_coirl(m: CoIRLModule, batch: dict) -> dict[str, float]:
@@ -398,13 +430,28 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5, help="throughput: interleaved steps per demo setting")
     ap.add_argument("--compile", action="store_true", help="throughput: add torch.compile settings (slow to build)")
     ap.add_argument("--crop-height", type=int, default=80, help="throughput: image height of the sky-crop settings")
+    ap.add_argument("--perceptions", nargs="+", default=["cameras"], choices=["cameras", "privileged", "blind"],
+                    help="model.perception kinds timed beside the camera path (LAW and CoIRL-AD each)")
     args = ap.parse_args()
     torch.set_flush_denormal(True)  # as CoIRLModule.setup does
     ratios = {}
     for size in args.sizes:
         w, h = map(int, (args.demo_image if size == "demo" else args.paper_image).split("x"))
         bsz = args.demo_batch if size == "demo" else 1
-        batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v for k, v in make_batch(B=bsz, A=16, H=h, W=w).items()}
+        batch = {k: v.to(DEVICE) if torch.is_tensor(v) else v
+                 for k, v in with_prev_frame(make_batch(B=bsz, A=16, H=h, W=w)).items()}
+        others = [p for p in args.perceptions if p != "cameras"]
+        if others:
+            med_p = step_times(SIZES[size], batch, others, args.steps)
+            clock = "wall ms" if DEVICE.type == "cuda" else "CPU ms at 1 thread"
+            print(f"[{size}] step time per perception ({clock}): batch {bsz}, camera images {w}x{h}, 16 agents, "
+                  f"{args.steps} interleaved steps on {DEVICE.type}")
+            for (perc, kind), t in med_p.items():
+                print(f"    {perc:<11} {'LAW' if kind == 'law' else 'CoIRL-AD':<9} {t * 1e3:9.1f} ms  "
+                      f"x cameras {med_p[('cameras', kind)] / t:6.1f}")
+            for perc in others:
+                for kind in ("law", "coirl"):
+                    print(f"step_speedup_{perc}_{kind}_{size}: {med_p[('cameras', kind)] / med_p[(perc, kind)]:.2f}")
         law, law_opt = build("law", SIZES[size])
         coirl, coirl_opt = build("coirl", SIZES[size])
         for m, o in ((law, law_opt), (coirl, coirl_opt)):

@@ -103,6 +103,16 @@ MODES: tuple[str, ...] = ("exchange", "observe", "disabled")
 COLLISION_PROTOCOLS: tuple[str, ...] = ("raster", "exact")
 
 
+def default_modules(actor: nn.Module) -> list[str]:
+    """The release's set for ``actor``: its tokenizer's exchanged submodules (``latent.<name>`` of
+    ``actor.latent.exchange_names()``: the view queries, decoders and position encoder of the camera
+    path, the privileged or blind perception's own tokenizer otherwise; :mod:`coirl.model.planner`),
+    then the waypoint queries, waypoint decoder and planning head."""
+    names = getattr(getattr(actor, "latent", None), "exchange_names", None)
+    tokenizer = [f"latent.{n}" for n in names()] if names is not None else list(RELEASE_MODULES[:3])
+    return [*tokenizer, *RELEASE_MODULES[3:]]
+
+
 def exchanged_tensors(actor: nn.Module, name: str) -> list[Tensor]:
     """Parameters and buffers of ``actor``'s submodule (or parameter) ``name``, in a fixed order."""
     try:
@@ -216,6 +226,8 @@ class Competition(pl.Callback):
         if not self.active:
             return
         if self._default_modules:
+            base = default_modules(actors["il"])  # the camera path's: RELEASE_MODULES
+            self.modules = [*base, *(n for n in self.modules if n not in base and n not in RELEASE_MODULES)]
             extra = INPUT_EMBEDDINGS + (DECISION_PATH if self.exchange == "decision_path" else ())
             for name in extra:
                 present = [getattr(actors[k], name, None) is not None for k in ("il", "rl")]

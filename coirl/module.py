@@ -54,7 +54,7 @@ class CoIRLModule(pl.LightningModule):
         small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128), embed_dims: int = 256, num_heads: int = 8,
         ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6, depth_bins: int = 64,
         depth_range: float = 61.2, wm_layers: int = 2, critic_layers: int = 2,
-        num_past_frames: int = 0, temporal_fusion: str = "early",
+        num_past_frames: int = 0, temporal_fusion: str = "early", perception: str = "cameras",
         # the releases' architecture details (configs/pieces/model_paper.yaml sets them; docs/fidelity.md)
         query_decoder: str = "detr", depth_start: float = 1.0, backbone_dropout: float = 0.0,
         backbone_drop_path: float = 0.2, imitation_norm: str = "valid",
@@ -100,7 +100,8 @@ class CoIRLModule(pl.LightningModule):
             depth_start=depth_start, decoder=query_decoder, backbone_dropout=backbone_dropout,
             backbone_drop_path=backbone_drop_path,
             num_past_frames=num_past_frames, temporal_fusion=temporal_fusion, n_steps=n_steps, n_modes=n_modes,
-            sigma_min=sigma_min, sigma_max=sigma_max, sigma_bound=sigma_bound, ego_status=ego_status, motion=motion)
+            sigma_min=sigma_min, sigma_max=sigma_max, sigma_bound=sigma_bound, ego_status=ego_status, motion=motion,
+            perception=perception)
         if rl_init_from_il and {"il", "rl"} <= set(st.actors):
             self.planner.copy_il_into_rl()
         self._build_rl_nets()
@@ -137,6 +138,9 @@ class CoIRLModule(pl.LightningModule):
         if hp.pg_estimator == "release" and hp.group_size < 2:
             raise UserError(f"model.pg_estimator='release' z-scores with the unbiased std: model.group_size must be "
                             f">= 2, got {hp.group_size}")
+        if hp.rl_method == "ppo_lite" and self.strategy.rl is not None and hp.perception != "cameras":
+            raise UserError(f"model.rl_method='ppo_lite' re-encodes the camera features with its behaviour actor: "
+                            f"it needs model.perception cameras, got {hp.perception!r}")
         if hp.plan_anchor == "mean" and hp.n_modes != 3:
             raise UserError(f"model.plan_anchor='mean' needs n_modes=3 (one mean trajectory per command), got {hp.n_modes}")
 
@@ -169,8 +173,7 @@ class CoIRLModule(pl.LightningModule):
 
     def forward(self, batch: dict) -> Tensor:
         """The deployed planner on a schema batch: displacements ``[B, n, 2]``."""
-        return self.planner(batch["img"], batch["lidar2img"], batch["ego_fut_cmd"], batch.get("img_past"),
-                            batch.get("ego_his_trajs"))
+        return self.planner(*self.planner.batch_inputs(batch))
 
     def configure_callbacks(self) -> list[pl.Callback]:
         """What every run of this module needs: the RNG state in checkpoints, the test report
@@ -185,7 +188,8 @@ class CoIRLModule(pl.LightningModule):
     def losses(self, batch: dict, step: int) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, dict]]:
         """The weighted loss parts of iteration ``step`` on ``batch``, the diagnostics and the actors'
         outputs on frame T (:func:`coirl.objective.training_objective`)."""
-        return training_objective(self.planner, self.nets, self.strategy, batch, step, self.reward_cfg, self.hparams)
+        return training_objective(self.planner, self.nets, self.strategy, self.planner.objective_batch(batch), step,
+                                  self.reward_cfg, self.hparams)
 
     def training_step(self, batch: dict, batch_idx: int) -> dict:
         parts, diag, outs = self.losses(batch, self.global_step)
@@ -247,7 +251,7 @@ class CoIRLModule(pl.LightningModule):
             opt.optimizer.step()
 
     def _log_step(self, batch: dict, total: Tensor, parts: dict, diag: dict, outs: dict, optimizers: list) -> None:
-        bs = batch["img"].shape[0]
+        bs = batch["ego_fut_cmd"].shape[0]
         self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs)
         for k, v in parts.items():
             self.log(f"train/loss_{k}", v.detach(), batch_size=bs)
@@ -385,7 +389,8 @@ class CoIRLModule(pl.LightningModule):
         for side, names in layout:
             lr = hp.lr if side == "il" or hp.rl_lr is None else hp.rl_lr
             rest = [p for n in names if n != "backbone" for p in parts[n]]
-            groups = ([{"params": parts["backbone"], "lr": hp.lr * hp.backbone_lr_mult}] if "backbone" in names else [])
+            groups = ([{"params": parts["backbone"], "lr": hp.lr * hp.backbone_lr_mult}]
+                      if "backbone" in names and parts["backbone"] else [])  # none without cameras
             if groups:
                 groups.append({"params": rest, "lr": lr})
             elif not rest:

@@ -377,33 +377,52 @@ class NuScenesDataset(Dataset):
             out["img_prev_past"] = torch.stack([views(p) for p in self.past_indices(j)])
         self._apply_grid_mask(out, gen)
         out.update(self.agents(i))
+        # frame T-3 as perfect perception sees it (model.perception privileged): its agents and map
+        prev = self.agents(j)
+        out.update({f"{k}_prev": prev[k] for k in PREV_AGENT_KEYS})
+        out["drivable_bev_prev"] = torch.from_numpy(self.cache.drivable_bev(j))
         return out
 
 
 AGENT_KEYS = ("agent_boxes", "agent_fut_boxes", "agent_fut_masks", "agent_cls", "agent_num_pts", "agent_eval_mask")
+PREV_AGENT_KEYS = ("agent_boxes", "agent_fut_boxes", "agent_fut_masks", "agent_cls")  # also at T-3, suffix _prev
 STRING_KEYS = ("token", "scene", "location")
+_AGENT_TAILS = {"agent_boxes": (5,), "agent_fut_boxes": (N_FUTURE, 5), "agent_fut_masks": (N_FUTURE,),
+                "agent_cls": (), "agent_num_pts": (), "agent_eval_mask": ()}
+
+
+def _pad_agents(samples: list[dict], keys: tuple[str, ...], suffix: str) -> dict:
+    """The agent keys ``k + suffix`` of ``samples`` padded to ``A = max(1, most agents)``, and
+    ``agent_valid + suffix`` (False for padding)."""
+    count = [len(s["agent_boxes" + suffix]) for s in samples]
+    b, a = len(samples), max(1, max(count))
+    batch = {}
+    for key in keys:
+        k = key + suffix
+        out = torch.zeros((b, a) + _AGENT_TAILS[key], dtype=samples[0][k].dtype)
+        for n, s in enumerate(samples):
+            out[n, : len(s[k])] = s[k]
+        batch[k] = out
+    valid = torch.zeros(b, a, dtype=torch.bool)
+    for n, c in enumerate(count):
+        valid[n, :c] = True
+    batch["agent_valid" + suffix] = valid
+    return batch
 
 
 def collate(samples: list[dict]) -> dict:
-    """Stack samples into a schema batch; agents padded to ``A = max(1, most agents)`` with ``agent_valid``."""
+    """Stack samples into a schema batch; agents padded to ``A = max(1, most agents)`` with ``agent_valid``
+    (those of frame T-3, where the samples have them, likewise with ``agent_valid_prev``)."""
+    padded = set(AGENT_KEYS) | {k + "_prev" for k in PREV_AGENT_KEYS}
     batch = {}
     for key in samples[0]:
         if key in STRING_KEYS:
             batch[key] = [s[key] for s in samples]
-        elif key not in AGENT_KEYS:
+        elif key not in padded:
             batch[key] = torch.stack([s[key] for s in samples])
-    b, a = len(samples), max(1, max(len(s["agent_boxes"]) for s in samples))
-    shapes = {"agent_boxes": (5,), "agent_fut_boxes": (N_FUTURE, 5), "agent_fut_masks": (N_FUTURE,),
-              "agent_cls": (), "agent_num_pts": (), "agent_eval_mask": ()}
-    for key, tail in shapes.items():
-        out = torch.zeros((b, a) + tail, dtype=samples[0][key].dtype)
-        for n, s in enumerate(samples):
-            out[n, : len(s[key])] = s[key]
-        batch[key] = out
-    valid = torch.zeros(b, a, dtype=torch.bool)
-    for n, s in enumerate(samples):
-        valid[n, : len(s["agent_boxes"])] = True
-    batch["agent_valid"] = valid
+    batch.update(_pad_agents(samples, AGENT_KEYS, ""))
+    if "agent_boxes_prev" in samples[0]:
+        batch.update(_pad_agents(samples, PREV_AGENT_KEYS, "_prev"))
     return batch
 
 
@@ -413,6 +432,7 @@ def check_batch(batch: dict, num_past_frames: int | None = None) -> None:
         raise ValueError("batch: missing key 'img'")
     b, v, _, h, w = batch["img"].shape
     a = batch["agent_boxes"].shape[1] if "agent_boxes" in batch else 1
+    a_prev = batch["agent_boxes_prev"].shape[1] if "agent_boxes_prev" in batch else 1
     n = N_FUTURE
     spec = {
         "img": ((b, V, 3, h, w), torch.float32), "img_prev": ((b, V, 3, h, w), torch.float32),
@@ -426,6 +446,9 @@ def check_batch(batch: dict, num_past_frames: int | None = None) -> None:
         "agent_fut_masks": ((b, a, n), torch.float32), "agent_valid": ((b, a), torch.bool),
         "agent_cls": ((b, a), torch.int64), "agent_num_pts": ((b, a), torch.int64),
         "agent_eval_mask": ((b, a), torch.bool), "drivable_bev": ((b, BEV_SIZE, BEV_SIZE), torch.bool),
+        "agent_boxes_prev": ((b, a_prev, 5), torch.float32), "agent_fut_boxes_prev": ((b, a_prev, n, 5), torch.float32),
+        "agent_fut_masks_prev": ((b, a_prev, n), torch.float32), "agent_valid_prev": ((b, a_prev), torch.bool),
+        "agent_cls_prev": ((b, a_prev), torch.int64), "drivable_bev_prev": ((b, BEV_SIZE, BEV_SIZE), torch.bool),
     }
     p = num_past_frames if num_past_frames is not None else (batch["img_past"].shape[1] if "img_past" in batch
                                                               else 0)

@@ -37,8 +37,17 @@ agent_cls              [B, A] int64                AGENT_VEHICLE, AGENT_HUMAN or
 agent_num_pts          [B, A] int64                lidar + radar points
 agent_eval_mask        [B, A] bool                 agents the collision metric uses
 drivable_bev           [B, 200, 200] bool          drivable area raster, see BEV_* below
+agent_boxes_prev       [B, A', 5] float32          agents at T-3 (frame T-3), ``A'`` padded apart
+agent_fut_boxes_prev   [B, A', n, 5] float32       agents at T-2..T-3+n (absolute, frame T-3)
+agent_fut_masks_prev   [B, A', n] float32          1 where that agent exists at that step
+agent_valid_prev       [B, A'] bool                False for padding
+agent_cls_prev         [B, A'] int64               as agent_cls
+drivable_bev_prev      [B, 200, 200] bool          drivable area around the ego at T-3 (frame T-3)
 token, scene, location list[str] of length B       sample token, scene name, map location
 =====================  ==========================  =========================================
+
+The ``*_prev`` agent and map keys are what ``model.perception: privileged`` reads at frame T-3
+(the world model's input); at a scene start they equal frame T's, like the other ``_prev`` keys.
 
 BEV raster: cell (row, col) covers x in [col/2 - 50, (col+1)/2 - 50) and
 y in [50 - (row+1)/2, 50 - row/2); i.e. ``col = floor(2x + 100)``,

@@ -75,7 +75,8 @@ def mlp(dims: list[int]) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """One planner (IL or RL actor) on top of the shared image features.
+    """One planner (IL or RL actor) on top of the shared image features (or, with ``tokenizer``,
+    of a frame's privileged or blind encoding: ``latent`` is then that per-actor tokenizer).
 
     ``forward(feats [B, V, hw, D], hw, lidar2img [B, V, 4, 4], img_hw, cmd [B, n_modes])`` returns
     ``dict(mu [B, n, 2], sigma [B, n], modes [B, n_modes, n, 2], wp [B, n, D], tokens [B, N_t, D])``;
@@ -104,6 +105,7 @@ class Actor(nn.Module):
         ego_status_dims: int = 0,
         decoder: str = "detr",
         sigma_bound: str = "clamp",
+        tokenizer: nn.Module | None = None,
     ) -> None:
         super().__init__()
         if not 0 < sigma_min <= sigma_max:
@@ -117,11 +119,15 @@ class Actor(nn.Module):
         self.sigma_min = sigma_min
         self.sigma_max = sigma_max
         self.sigma_bound = sigma_bound
-        latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout, decoder=decoder)
-        latent_kwargs.update(latent or {})
-        if latent_kwargs["embed_dims"] != embed_dims:
-            raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
-        self.latent = LatentExtractor(**latent_kwargs)
+        if tokenizer is not None:  # model.perception privileged / blind: tokens from that frame's encoding
+            self.latent: nn.Module = tokenizer
+        else:
+            latent_kwargs = dict(embed_dims=embed_dims, num_heads=num_heads, ffn_dims=ffn_dims, dropout=dropout,
+                                 decoder=decoder)
+            latent_kwargs.update(latent or {})
+            if latent_kwargs["embed_dims"] != embed_dims:
+                raise ValueError("Actor: latent.embed_dims must equal the actor's embed_dims")
+            self.latent = LatentExtractor(**latent_kwargs)
         self.decoder = decoder
         self.waypoint_queries = nn.Parameter(torch.randn(n_steps, embed_dims))  # N(0, 1), as nn.Embedding
         self.waypoint_decoder = (release_decoder(embed_dims, num_heads, ffn_dims, dropout)[0] if decoder == "release"
@@ -162,7 +168,9 @@ class Actor(nn.Module):
             self.register_buffer("attn_mask", m, persistent=False)
 
     def encode(self, feats: Tensor, hw: tuple[int, int], lidar2img: Tensor, img_hw: tuple[int, int]) -> Tensor:
-        """Latent state ``tokens [B, N_t, D]``."""
+        """Latent state ``tokens [B, N_t, D]`` from the camera features (the camera path's
+        :class:`LatentExtractor`; a ``tokenizer`` given instead reads the frame's encoding in
+        :meth:`coirl.model.planner.Planner.perceive`)."""
         return self.latent(feats, hw, lidar2img, img_hw)
 
     def waypoints(self, tokens: Tensor) -> Tensor:

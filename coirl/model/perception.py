@@ -430,8 +430,9 @@ class QueryDecoderLayer(nn.Module):
     keeps both constants in the residual stream; the tokens then barely depend on the image,
     measured: std across samples 0.01 of the token scale 1.)
 
-    ``forward(tgt [N, Q, D], query_pos [N, Q, D], memory [N, M, D], memory_pos [N, M, D] | None)
-    -> [N, Q, D]``.
+    ``forward(tgt [N, Q, D], query_pos [N, Q, D], memory [N, M, D], memory_pos [N, M, D] | None,
+    memory_mask [N, M] bool | None) -> [N, Q, D]``; ``memory_mask`` True where a memory entry is
+    padding (a set of agents padded per batch), which no query reads.
     """
 
     def __init__(self, embed_dims: int, num_heads: int, ffn_dims: int, dropout: float) -> None:
@@ -443,11 +444,12 @@ class QueryDecoderLayer(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(embed_dims) for _ in range(3))
         self.dropouts = nn.ModuleList(nn.Dropout(dropout) for _ in range(3))
 
-    def forward(self, tgt: Tensor, query_pos: Tensor, memory: Tensor, memory_pos: Tensor | None = None) -> Tensor:
+    def forward(self, tgt: Tensor, query_pos: Tensor, memory: Tensor, memory_pos: Tensor | None = None,
+                memory_mask: Tensor | None = None) -> Tensor:
         q = tgt + query_pos
         tgt = self.norms[0](tgt + self.dropouts[0](self.self_attn(q, q, tgt, need_weights=False)[0]))
         key = memory if memory_pos is None else memory + memory_pos
-        read = self.cross_attn(tgt + query_pos, key, memory, need_weights=False)[0]
+        read = self.cross_attn(tgt + query_pos, key, memory, key_padding_mask=memory_mask, need_weights=False)[0]
         tgt = self.norms[1](tgt + self.dropouts[1](read))
         return self.norms[2](tgt + self.dropouts[2](self.ffn(tgt)))
 
@@ -458,8 +460,9 @@ def query_decoder(embed_dims: int, num_heads: int, ffn_dims: int, dropout: float
 
 
 def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memory_pos: Tensor | None = None,
-                   content_from_queries: bool = False) -> Tensor:
-    """Learned ``queries [Q, D]`` read ``memory [N, M, D]`` through ``layers``: ``-> [N, Q, D]``.
+                   content_from_queries: bool = False, memory_mask: Tensor | None = None) -> Tensor:
+    """Learned ``queries [Q, D]`` read ``memory [N, M, D]`` through ``layers``: ``-> [N, Q, D]``
+    (``memory_mask [N, M]``: True for padding entries, see :class:`QueryDecoderLayer`).
 
     The queries are positional embeddings (DETR / PETR). The content stream starts from
     zero (default: what a query outputs is what it read), or from the queries themselves
@@ -469,7 +472,7 @@ def decode_queries(layers: nn.ModuleList, queries: Tensor, memory: Tensor, memor
     query_pos = queries.unsqueeze(0).expand(memory.shape[0], -1, -1)
     tgt = query_pos if content_from_queries else torch.zeros_like(query_pos)
     for layer in layers:
-        tgt = layer(tgt, query_pos, memory, memory_pos)
+        tgt = layer(tgt, query_pos, memory, memory_pos, memory_mask)
     return tgt
 
 
@@ -536,6 +539,11 @@ class LatentExtractor(nn.Module):
     def num_tokens(self) -> int:
         """N_t = V * Q."""
         return self.num_views * self.queries_per_view
+
+    @staticmethod
+    def exchange_names() -> tuple[str, ...]:
+        """Its submodules the competition exchanges between the actors (the release's)."""
+        return ("view_queries", "view_decoders", "position_encoder")
 
     def forward(
         self, feats: Tensor, hw: tuple[int, int], lidar2img: Tensor, img_hw: tuple[int, int]
