@@ -387,3 +387,222 @@ def test_sim_bad_input_is_one_clear_error(tiny_world, tiny_ckpt, tmp_path, capsy
     torch.save(state, tmp_path / "other.ckpt")
     msg = _error(capsys, *base, "--data.dataroot", str(tiny_world), "--ckpt_path", str(tmp_path / "other.ckpt"))
     assert "cameras differ" in msg and "64x36 here, 128x72 there" in msg
+
+
+# ----------------------------------------------------------------------------- command rules (issue 30)
+
+
+def test_every_command_rule_is_the_caches_at_logged_poses_and_the_route_frame_ignores_drift(sim_world, tiny_world):
+    """At every logged keyframe (80) the route-frame, ego-frame and log commands are the cache's
+    ``cmd`` and the route-frame point is the ego-frame one; off the logged pose by 1 m and 4 deg
+    (either side) the route-frame point moves by less than 1 cm and its command never changes,
+    while the ego-frame rule flips the command at 10 or more of the 80 keyframes."""
+    from coirl.datamodules import NuScenesDataModule
+    from coirl.sim.command import commands, offset_pose, route_frame_target
+
+    w, scenes = sim_world
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), image_cache=False)
+    dm.indices("val")
+    a, meta = dm.cache.arrays, dm.cache.meta
+    flips = {(1.0, 4.0): [0, 0], (-1.0, -4.0): [0, 0]}
+    for name, sc in scenes.items():
+        rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+        for kf in range(sc.keyframes):
+            t = kf * 5
+            log = expert_rear_state(sc, t)
+            assert commands(sc, log, log, t) == dict.fromkeys(("route_frame", "ego_frame", "log"), a["cmd"][rows[kf]])
+            np.testing.assert_allclose(route_frame_target(sc, log, t), route_target(sc, log, t), rtol=0, atol=1e-9)
+            for (lat, deg), f in flips.items():
+                pose = offset_pose(log, lat, math.radians(deg))
+                c = commands(sc, pose, log, t)
+                assert c["log"] == a["cmd"][rows[kf]]
+                assert np.abs(route_frame_target(sc, pose, t) - route_frame_target(sc, log, t)).max() < 0.01
+                f[0] += c["route_frame"] != c["log"]
+                f[1] += c["ego_frame"] != c["log"]
+    assert all(f[0] == 0 and f[1] >= 10 for f in flips.values()), flips
+
+
+def test_expert_time_at_a_stop_in_the_log_is_the_step_itself():
+    """While the logged expert stands (steps 2-5 at s = 2 m), the time the log is at s = 2 is the
+    step asked for (so a logged pose keeps its own lookahead); before the stop the first instant,
+    after it the last; moving, the unique (interpolated) instant; outside the log its ends."""
+    from coirl.sim.command import S_TOL, expert_time_at
+
+    s_log = np.array([0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 3.0, 4.0])
+    assert [expert_time_at(s_log, 2.0, t) for t in (2, 3, 5)] == [2.0, 3.0, 5.0]
+    assert expert_time_at(s_log, 2.0, 0) == pytest.approx(2.0 - S_TOL, abs=1e-12)
+    assert expert_time_at(s_log, 2.0, 7) == pytest.approx(5.0 + S_TOL, abs=1e-12)
+    assert expert_time_at(s_log, 3.5, 0) == pytest.approx(6.5, abs=1e-5)
+    assert expert_time_at(s_log, 3.5, 7) == pytest.approx(6.5, abs=1e-5)
+    assert (expert_time_at(s_log, -1.0, 4), expert_time_at(s_log, 9.0, 1)) == (0.0, 7.0)
+
+
+# ----------------------------------------------------------------------------- off-log and past frames (issue 30)
+
+
+def _moved_origin(lat: float, dyaw: float) -> np.ndarray:
+    """The lidar origin ``[2]`` of a pose moved ``lat`` m to its left and turned ``dyaw`` rad
+    counter-clockwise about its rear axle (``D_LIDAR`` behind the lidar), in the old lidar frame."""
+    return np.array([-lat, -D_LIDAR]) + D_LIDAR * np.array([-math.sin(dyaw), math.cos(dyaw)])
+
+
+def _offset_frame(q: np.ndarray, lat: float, dyaw: float) -> np.ndarray:
+    """Lidar-frame points ``q [K, 2]`` of a pose, in the lidar frame of that pose moved as
+    :func:`_moved_origin` (by hand)."""
+    f = np.array([-math.sin(dyaw), math.cos(dyaw)])  # the new forward, in the old lidar frame
+    r = np.array([math.cos(dyaw), math.sin(dyaw)])  # the new right
+    d = np.asarray(q, float) - _moved_origin(lat, dyaw)
+    return np.stack([d @ r, d @ f], axis=1)
+
+
+def test_off_log_start_builds_the_batch_at_that_pose(sim_world):
+    """Started 1 m left of and 4 deg off the logged pose at keyframe 7: the ego history and the
+    expert's future the planner gets are the logged ones moved into that frame (by hand), the
+    route-frame command is the log's, the cameras see another image while the past frame (logged
+    pose) and lidar2img stay; at keyframe 8, back on the log (the probe replays), the history's
+    keyframe 7 point is the moved lidar origin."""
+    from coirl.datamodules.synth.rig import LIDAR_TRANSLATION
+
+    assert LIDAR_TRANSLATION[:2] == (D_LIDAR, 0.0)
+    w, scenes = sim_world
+    sc = scenes["scene-0004"]
+    lat, dyaw = 1.0, math.radians(4.0)
+    spec = ViewSpec((48, 28), crop_top=4, num_past_frames=1)
+
+    def drive(offset):
+        seen = []
+
+        def probe(ctx):
+            seen.append((ctx["t"], ctx["batch"], ctx["expert_plan"]))
+            return ctx["expert_plan"]
+
+        run = run_scene(sc, Planner("probe", probe, needs_images=True, replay=True), inputs=Inputs(spec, w.calib),
+                        first_keyframe=7, start_offset=offset)
+        return run, seen
+
+    run0, on = drive((0.0, 0.0))
+    run1, off = drive((lat, dyaw))
+    assert [t for t, *_ in off] == [35, 40] and run1.start_offset == (lat, dyaw)
+    (_, b0, fut0), (_, b1, fut1) = on[0], off[0]
+    his0 = b0["ego_his_trajs"][0].double().numpy()
+    past = np.stack([-his0[1] - his0[0], -his0[1]])  # logged lidar positions at keyframes 5, 6
+    moved = _offset_frame(past, lat, dyaw)
+    np.testing.assert_allclose(b1["ego_his_trajs"][0].double().numpy(), np.diff(np.vstack([moved, [0, 0]]), axis=0),
+                               rtol=0, atol=2e-5)
+    moved_fut = _offset_frame(np.cumsum(fut0, axis=0), lat, dyaw)
+    np.testing.assert_allclose(fut1, np.diff(np.vstack([[0, 0], moved_fut]), axis=0), rtol=0, atol=1e-9)
+    assert np.abs(fut1 - fut0).max() > 0.2  # the offset is large enough to show
+    assert torch.equal(b1["ego_fut_cmd"], b0["ego_fut_cmd"]) and run1.commands[0]["route_frame"] == run1.commands[0]["log"]
+    assert (b1["img"] - b0["img"]).abs().mean() > 0.05  # rendered at the moved pose
+    assert torch.equal(b1["img_past"], b0["img_past"]) and torch.equal(b1["lidar2img"], b0["lidar2img"])
+    (_, c0, _), (_, c1, _) = on[1], off[1]
+    assert torch.equal(c1["img"], c0["img"]) and not torch.equal(c1["img_past"], c0["img_past"])
+    h0, h1 = c0["ego_his_trajs"][0].double().numpy(), c1["ego_his_trajs"][0].double().numpy()
+    np.testing.assert_allclose(h1.sum(0), h0.sum(0), rtol=0, atol=1e-5)  # keyframe 6 stays logged
+    # keyframe 7's point moved by the lidar origin's shift (a length: keyframe 8's frame is turned)
+    assert np.linalg.norm(h1[1] - h0[1]) == pytest.approx(np.linalg.norm(_moved_origin(lat, dyaw)), abs=1e-5)
+
+
+def test_two_past_frame_batch_at_the_logged_pose_is_the_datamodules(sim_world, tiny_world):
+    """With ``data.num_past_frames: 2`` the simulator's batch at every logged keyframe from the
+    scene's start (keyframes 0 and 1 repeat the earliest frame, as the DataModule) is the
+    DataModule's: ``img_past [2, 6, 3, H, W]`` newest first, the image, history and command."""
+    from coirl.datamodules import NuScenesDataModule
+
+    w, scenes = sim_world
+    name = "scene-0002"
+    seen = []
+
+    def probe(ctx):
+        seen.append((ctx["t"], ctx["batch"]))
+        return ctx["expert_plan"]
+
+    spec = ViewSpec((64, 36), num_past_frames=2)
+    run_scene(scenes[name], Planner("probe", probe, needs_images=True, replay=True), inputs=Inputs(spec, w.calib),
+              first_keyframe=0)
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), num_past_frames=2, image_cache=False)
+    split = scenes[name].split
+    ds = dm.dataset(split)
+    a, meta = dm.cache.arrays, dm.cache.meta
+    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+    pos = {int(r): k for k, r in enumerate(ds.indices)}
+    assert [t // 5 for t, _ in seen] == list(range(0, 9))
+    for t, b in seen:
+        item = ds[pos[int(rows[t // 5])]]
+        assert b["img_past"].shape[1:3] == (2, 6)
+        for key in ("img", "img_past", "ego_his_trajs", "ego_fut_cmd"):
+            assert b[key].shape[1:] == item[key].shape and b[key].dtype == item[key].dtype, key
+            assert torch.equal(b[key][0], item[key]), (key, t)
+        torch.testing.assert_close(b["lidar2img"][0], item["lidar2img"], rtol=1e-6, atol=1e-6)
+    assert torch.equal(seen[0][1]["img_past"][0, 0], seen[0][1]["img_past"][0, 1])  # the scene start repeats
+    assert not torch.equal(seen[3][1]["img_past"][0, 0], seen[3][1]["img_past"][0, 1])
+
+
+def test_sim_summary_has_the_flip_counts_benchmark_and_taxonomy(tiny_world, tmp_path, capsys):
+    """``coirl sim --scenes all --command ego_frame``: the planner gets the ego-frame rule's
+    command; the summary's flip counts are those of the scene records' per-tick commands (the
+    constant-velocity planner leaves the route: the ego-frame rule flips, the route frame does
+    not), its benchmark means are the summary's and its shares the scenes' failures."""
+    out = tmp_path / "cv_all"
+    _sim(tiny_world, "--planner", "cv", "--scenes", "all", "--command", "ego_frame", "--out", str(out), "--no-gif",
+         "--n_boot", "200")
+    text = capsys.readouterr().out
+    assert "benchmark: 1 seed(s) x 8 scene(s)" in text and "collision_leader" in text and "route_frame flips" in text
+    doc = json.loads((out / "summary.json").read_text())
+    assert len(doc["scenes"]) == 8 and doc["command"] == "ego_frame"
+    ticks = [tk for s in doc["scenes"] for tk in json.loads((out / f"{s}.json").read_text())["ticks"]]
+    assert all(tk["cmd"] == tk["commands"]["ego_frame"] for tk in ticks)
+    flips = doc["command_flips"]
+    assert flips["ticks"] == len(ticks) == 56
+    for rule in ("route_frame", "ego_frame"):
+        assert flips["flips"][rule] == sum(tk["commands"][rule] != tk["commands"]["log"] for tk in ticks)
+    assert flips["flips"]["route_frame"] == 0 and flips["flips"]["ego_frame"] >= 20
+    b = doc["benchmark"]
+    for k in ("pdms", "nc", "dac", "ep", "ttc", "comfort"):
+        assert b["metrics"][k]["mean"] == pytest.approx(doc["summary"][k], abs=1e-6)
+        assert b["metrics"][k]["ci_low"] <= b["metrics"][k]["mean"] <= b["metrics"][k]["ci_high"]
+    for c, share in b["taxonomy"]["share"].items():
+        assert share == pytest.approx(np.mean([c in m["failures"] for m in doc["per_scene"].values()]), abs=1e-6)
+    assert sum(b["taxonomy"]["first"].values()) == pytest.approx(1.0)
+    assert b["taxonomy"]["share"]["offroad_curve"] > 0  # constant velocity leaves curved roads
+
+
+def test_sim_events_carry_what_the_taxonomy_reads(sim_world):
+    """From real runs: an ego that stops at once and is rear-ended (scene-0005) is stalled (below
+    the EP threshold), not a collision class; constant velocity in scene-0002 drives into an oncoming car (heading about
+    180 deg off: crossing / oncoming) and in scene-0003 leaves the road in its curve: the off-road
+    step is the first outside (the step before inside), the route bends there and the ego is
+    beside it."""
+    from coirl.sim.benchmark import scene_failures
+    from coirl.sim.metrics import drivable_inside
+    from coirl.sim.planners import cv_planner
+
+    w, scenes = sim_world
+    stop = scene_metrics(run_scene(scenes["scene-0005"], Planner("stop", lambda ctx: np.zeros((6, 2)))))
+    # the tiny world's closed loop lasts 3.5 s: braking from 9 m/s covers a third of the expert's progress
+    assert stop["collisions"] == 1 and 0.25 < stop["ep"] < 0.5
+    assert scene_failures(stop) == ([], "none") and scene_failures(stop, stall_ep=0.5) == (["stalled"], "stalled")
+    cv = scene_metrics(run_scene(scenes["scene-0002"], cv_planner()))
+    (ev,) = cv["collision_events"]
+    assert ev["category"] == "vehicle.car" and abs(ev["rel_heading_deg"]) > 150 and ev["rel_lon_m"] > 0
+    assert ev["before_step"] == ev["step"] - 10 and ev["before_lon_m"] > ev["rel_lon_m"]
+    assert scene_failures(cv)[0] == ["collision_crossing_or_cut_in"]
+    run = run_scene(scenes["scene-0003"], cv_planner())
+    m = scene_metrics(run)
+    off, inside = m["offroad"], drivable_inside(run)
+    assert off is not None and not inside[off["step"] - run.t0] and inside[:off["step"] - run.t0].all()
+    assert off["route_abs_kappa"] >= 0.005 and abs(off["route_offset_m"]) > 1.0
+    assert scene_failures(m)[0] == ["offroad_curve"]
+
+
+def test_sim_command_and_start_offset_options(capsys):
+    """``--start_offset 1,4`` is 1 m and 4 degrees (in radians); a malformed one, an unknown
+    ``--command`` and ``--n_boot 0`` are one clear error each."""
+    from coirl.sim.cli import parse_args
+
+    args = parse_args(["--start_offset", "1,-4", "--command", "ego_frame"])
+    assert args.start_offset == (1.0, pytest.approx(math.radians(-4.0))) and args.command == "ego_frame"
+    assert parse_args([]).command == "route_frame" and parse_args([]).start_offset is None
+    assert "LAT_M,YAW_DEG" in _error(capsys, "--start_offset", "1m", "--planner", "cv")
+    assert "--command" in _error(capsys, "--command", "oracle", "--planner", "cv")
+    assert "--n_boot" in _error(capsys, "--n_boot", "0", "--planner", "cv")

@@ -15,10 +15,12 @@ Modules (one job each):
 scenes      open a synthetic world, re-create a scene (map, agents, expert route)
 render      the world's renderer at a closed-loop ego pose (JPEG as on disk)
 batch       views, lidar2img, ego history and command exactly as the DataModule
+command     the closed-loop command: route frame, ego frame or the log's; flip counts
 tracker     kinematic bicycle model and its plan tracker (named limits)
 planners    model (DeployedPlanner), expert, constant velocity, mean per command
 agents      log replay and reactive agents (the world's car-following model)
 metrics     collisions, drivable area, progress, TTC, comfort, PDM-style score
+benchmark   means with bootstrap intervals over scenes and seeds, failure taxonomy
 loop        the 2 Hz closed loop with 10 Hz sub-steps, the route's arc length
 gif         animated BEV + front camera per scene
 cli         ``coirl sim`` (argument checks, table, JSON)

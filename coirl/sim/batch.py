@@ -55,7 +55,8 @@ def history_and_command(past: list[np.ndarray], target: np.ndarray) -> tuple[tor
     Args:
         past: lidar origins of the previous keyframes in the current lidar frame, oldest first
             (fewer than 2 at a scene start: the earliest repeats, as in the cache).
-        target: the route point 3 s ahead (:func:`coirl.sim.loop.route_target`), lidar frame ``[2]``.
+        target: the lidar-frame point ``[2]`` 3 s ahead whose x decides the command
+            (:mod:`coirl.sim.command`).
     """
     pos = np.stack([*past, np.zeros(2), np.asarray(target, float)])
     rec = ego_offsets(pos, len(past))

@@ -2,20 +2,24 @@
 
     coirl sim --ckpt_path runs/demo/version_0/checkpoints/last.ckpt \\
         [--scenes val|all|scene-0004,scene-0010] [--agents log|reactive] [--out DIR] \\
-        [--planner model|expert|expert_tracked|cv|mean] [--data.dataroot DIR] [--no-gif]
+        [--planner model|expert|expert_tracked|cv|mean] [--data.dataroot DIR] [--no-gif] \\
+        [--command route_frame|ego_frame|log] [--start_offset LAT_M,YAW_DEG] [--n_boot 2000]
 
 The views are built with the data settings the checkpoint recorded (``image_size``,
 ``crop_top``, ``num_past_frames``, ``normalize_mean/std``): what the planner trained on. The
 world is the checkpoint's training world, or ``--data.dataroot`` (another world of the same rig:
 its cameras are checked against the training world's). Without a checkpoint (the baselines)
 ``--data.dataroot`` names the world. Writes ``<out>/<scene>.json`` per scene,
-``<out>/summary.json`` and ``<out>/<scene>.gif``; prints the table and the cost per tick.
+``<out>/summary.json`` and ``<out>/<scene>.gif``; prints the table, the benchmark (means with
+bootstrap intervals, failure taxonomy: :mod:`coirl.sim.benchmark`), how many commands each rule
+flips against the log's (:mod:`coirl.sim.command`) and the cost per tick.
 """
 
 from __future__ import annotations
 
 import argparse
 import inspect
+import math
 import sys
 import time
 from pathlib import Path
@@ -25,6 +29,8 @@ import torch
 
 from coirl.atomic import atomic_write_json, jsonable
 from coirl.config import UserError
+from coirl.sim.benchmark import N_BOOT, annotate_failures, benchmark, format_benchmark
+from coirl.sim.command import COMMAND_RULES, command_flips
 from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
 from coirl.sim.metrics import COMFORT, summarise, scene_metrics
 from coirl.sim.planners import PLANNERS, Planner, cv_planner, expert_planner, mean_planner, model_planner
@@ -54,8 +60,24 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--data.version", dest="version", default=None)
     ap.add_argument("--gif", default=True, action=argparse.BooleanOptionalAction, help="write a GIF per scene")
     ap.add_argument("--num_threads", type=int, default=None, help="torch intra-op threads (1 on shared cores)")
+    ap.add_argument("--command", default="route_frame", choices=COMMAND_RULES,
+                    help="the planner's driving command: the route's geometry ahead of the ego's progress, in the "
+                         "route's frame (default); the same point in the ego's own frame; or the log's (oracle)")
+    ap.add_argument("--start_offset", default=None, type=_start_offset, metavar="LAT_M,YAW_DEG",
+                    help="start every scene off the logged pose: metres to the left, degrees counter-clockwise")
+    ap.add_argument("--n_boot", type=int, default=N_BOOT, help="bootstrap resamples of the benchmark's intervals")
     ap.add_argument("--first_keyframe", type=int, default=FIRST_KEYFRAME, help=argparse.SUPPRESS)
     return ap.parse_args(argv)
+
+
+def _start_offset(text: str) -> tuple[float, float]:
+    """``"LAT_M,YAW_DEG"`` -> (metres, radians)."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        lat, deg = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT_M,YAW_DEG (e.g. 1.0,4), got {text!r}") from None
+    return lat, math.radians(deg)
 
 
 def data_settings(ckpt_data: dict | None, dataroot: str | None = None, version: str | None = None) -> dict:
@@ -159,7 +181,9 @@ def scene_record(run: SceneRun, metrics: dict) -> dict:
         "scene": run.scene.name, "split": run.scene.split, "planner": run.planner, "agents": run.agents_mode,
         "location": run.scene.plan.location, "route": run.scene.plan.route, "events": run.scene.events,
         "metrics": metrics,
-        "ticks": [{"step": t, "time_s": t / 10, "cmd": cmd, "plan_global_lidar": pts} for t, cmd, pts in run.plans],
+        "command": run.command, "start_offset": {"lateral_m": run.start_offset[0], "yaw_rad": run.start_offset[1]},
+        "ticks": [{"step": t, "time_s": t / 10, "cmd": cmd, "commands": c, "plan_global_lidar": pts}
+                  for (t, cmd, pts), c in zip(run.plans, run.commands)],
         "ego": {"steps": list(range(run.t0, run.t_end + 1)), "fields": ["x", "y", "yaw", "v", "steer", "accel"],
                 "states": np.concatenate([run.ego[sl], run.accel[sl, None]], axis=1)},
         "timing_s": run.timing, "ticks_run": run.ticks,
@@ -179,13 +203,39 @@ def write_tensorboard(out: Path, planner: str, summary: dict, per_scene: dict[st
             tb.add_scalar(f"sim/{planner}/scene_pdms", float(m["pdms"]), i)
 
 
-def sim_main(argv: list[str]) -> dict:
-    """Run ``coirl sim``; returns the summary dict."""
-    args = parse_args(argv)
+def check_args(args) -> None:
+    """Refuse bad numbers before any work (one error line); apply ``--num_threads``."""
+    if args.n_boot < 1:
+        raise UserError(f"--n_boot must be >= 1, got {args.n_boot}")
     if args.num_threads is not None:
         if args.num_threads < 1:
             raise UserError(f"--num_threads must be >= 1, got {args.num_threads}")
         torch.set_num_threads(args.num_threads)
+
+
+def renderer_for(scene, needs_images: bool, gif: bool):
+    """The scene's camera renderer: all six views for a camera planner, the front one for a GIF
+    alone, None when nothing is drawn."""
+    if not (needs_images or gif):
+        return None
+    from coirl.datamodules.schema import CAMERAS
+    from coirl.sim.render import scene_renderer
+
+    return scene_renderer(scene, CAMERAS if needs_images else ("CAM_FRONT",))
+
+
+def format_flips(flips: dict) -> str:
+    """One line: each command rule's flips against the log's command, and the commands' counts."""
+    return (f"commands against the log's at the same keyframe: route_frame flips {flips['flips']['route_frame']}, "
+            f"ego_frame {flips['flips']['ego_frame']} of {flips['ticks']} ticks (left / straight / right: "
+            + ", ".join(f"{r} " + "/".join(str(flips['counts'][r][n]) for n in ("left", "straight", "right"))
+                        for r in ("log", "route_frame", "ego_frame")) + ")")
+
+
+def sim_main(argv: list[str]) -> dict:
+    """Run ``coirl sim``; returns the summary dict."""
+    args = parse_args(argv)
+    check_args(args)
     from coirl.sim.scenes import load_scene, open_world, select_scenes
 
     module, ckpt_data = None, {}
@@ -206,21 +256,20 @@ def sim_main(argv: list[str]) -> dict:
     timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0, "setup": 0.0,
               "metrics": 0.0, "gif": 0.0}
     ticks = 0
+    tick_commands: list[dict[str, int]] = []
+    start_offset = args.start_offset or (0.0, 0.0)
     t_start = time.perf_counter()
     for i, name in enumerate(names):
         c0 = time.perf_counter()
         scene = load_scene(world, name)
-        sr = None
-        if planner.needs_images or args.gif:
-            from coirl.datamodules.schema import CAMERAS
-            from coirl.sim.render import scene_renderer
-
-            sr = scene_renderer(scene, CAMERAS if planner.needs_images else ("CAM_FRONT",))
+        sr = renderer_for(scene, planner.needs_images, args.gif)
         timing["setup"] += time.perf_counter() - c0
         run = run_scene(scene, planner, args.agents, inputs, keep_front=args.gif, renderer=sr,
-                        first_keyframe=args.first_keyframe)
+                        first_keyframe=args.first_keyframe, command=args.command, start_offset=start_offset)
         c1 = time.perf_counter()
         m = scene_metrics(run)
+        annotate_failures({name: m})
+        tick_commands += run.commands
         c2 = time.perf_counter()
         per_scene[name] = m
         atomic_write_json(out / f"{name}.json", scene_record(run, m), indent=1)
@@ -238,15 +287,22 @@ def sim_main(argv: list[str]) -> dict:
               f"progress {m['ep']:.2f} ({time.perf_counter() - c0:.1f} s)", file=sys.stderr, flush=True)
     total = time.perf_counter() - t_start
     summary = summarise(per_scene)
-    title = (f"closed loop: planner {desc}, agents {args.agents}, {len(names)} scene(s) of {world.dataroot} "
-             f"from keyframe {args.first_keyframe} ({ticks} ticks of 0.5 s)")
+    title = (f"closed loop: planner {desc}, agents {args.agents}, command {args.command}, {len(names)} scene(s) of "
+             f"{world.dataroot} from keyframe {args.first_keyframe} ({ticks} ticks of 0.5 s)"
+             + (f", start offset {start_offset[0]:g} m, {np.degrees(start_offset[1]):g} deg" if any(start_offset) else ""))
     print(format_sim_table(per_scene, summary, title))
+    bench = benchmark([per_scene], args.n_boot)
+    flips = command_flips(tick_commands)
+    print(format_benchmark(bench))
+    print(format_flips(flips))
     per_tick = {k: timing[k] / max(ticks, 1) for k in ("render", "batch", "planner", "tracker", "agents")}
     print("per tick: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in per_tick.items())
           + f"; per scene: setup {timing['setup'] / len(names):.2f} s, metrics {timing['metrics'] / len(names):.2f} s, "
           f"gif {timing['gif'] / len(names):.2f} s; total {total:.1f} s")
     doc = {"planner": planner.name, "description": desc, "agents": args.agents, "dataroot": str(world.dataroot),
-           "scenes": names, "first_keyframe": args.first_keyframe, "summary": summary,
+           "scenes": names, "first_keyframe": args.first_keyframe, "command": args.command,
+           "start_offset": {"lateral_m": start_offset[0], "yaw_rad": start_offset[1]}, "summary": summary,
+           "benchmark": bench, "command_flips": flips,
            "per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "collision_events"} for k, v in per_scene.items()},
            "timing_per_tick_s": per_tick, "timing_total_s": total, "ticks": ticks, "comfort_bounds": COMFORT,
            "checkpoint": args.ckpt_path, "notes": notes}

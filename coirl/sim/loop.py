@@ -1,16 +1,18 @@
 """The closed loop of one scene: every 0.5 s render, build the batch, plan, track for 5 x 0.1 s.
 
 Start: keyframe :data:`FIRST_KEYFRAME` (= ``N_HISTORY``, 1 s in), on the expert's logged state
-(pose, speed, the route's curvature as the wheel angle); the keyframes before it are the ego's
-history (its past camera frames rendered at the logged poses). So every planner starts with
-the two past displacements the dataset gives a keyframe that far into its scene. End: the
-scene's last keyframe (the agents' logs end there).
+(pose, speed, the route's curvature as the wheel angle), or off it by ``start_offset`` (metres
+to the left, radians counter-clockwise: :func:`coirl.sim.command.offset_pose`; a replaying
+planner is back on its log from the next step); the keyframes before it are the ego's history
+(its past camera frames rendered at the logged poses). So every planner starts with the two
+past displacements the dataset gives a keyframe that far into its scene. End: the scene's last
+keyframe (the agents' logs end there).
 
 Per tick at step ``t`` (keyframe ``k``):
 
-1. the command: the route point the expert reaches 3 s later (``N_FUTURE`` keyframes, clamped
-   at the scene end), measured along the route from the ego's projection onto it, in the ego's
-   lidar frame, through the dataset's +-2 m rule (:func:`route_target`);
+1. the command by the run's rule (:mod:`.command`: by default the route's own geometry 3 s
+   ahead of the ego's progress along it, in the route's frame; or in the ego's frame; or the
+   log's), every rule's command kept for the flip counts;
 2. the history: the ego's own closed-loop lidar positions at keyframes ``k - 2``, ``k - 1``;
 3. for image planners: the six cameras rendered at the ego's pose with the agents of step ``t``,
    the past frames those of the ego's previous ticks (:mod:`.render`, :mod:`.batch`);
@@ -36,6 +38,7 @@ from coirl.datamodules.synth.rig import Calibration
 from coirl.datamodules.synth.traffic import DT
 from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
 from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
+from coirl.sim.command import COMMAND_RULES, commands, offset_pose, path_arclength, route_target  # noqa: F401
 from coirl.sim.planners import Planner
 from coirl.sim.render import render_views, scene_renderer
 from coirl.sim.scenes import SimScene
@@ -51,7 +54,9 @@ class SceneRun:
 
     ego ``[N, 5]`` rear-axle state ``x, y, yaw, v, steer`` (the logged expert before ``t0``);
     accel ``[N]`` applied in the step ending there; plans: per tick ``(t, cmd, [n + 1, 2]``
-    global lidar positions ``)``; timing: seconds summed over the ticks per stage.
+    global lidar positions ``)``; commands: per tick every rule's command
+    (:func:`coirl.sim.command.commands`), ``command`` the rule that drove; timing: seconds summed
+    over the ticks per stage.
     """
 
     scene: SimScene
@@ -66,6 +71,9 @@ class SceneRun:
     timing: dict[str, float] = field(default_factory=dict)
     ticks: int = 0
     front: list[np.ndarray] = field(default_factory=list)
+    command: str = "route_frame"
+    commands: list[dict[str, int]] = field(default_factory=list)
+    start_offset: tuple[float, float] = (0.0, 0.0)
 
 
 def expert_rear_state(scene: SimScene, t: int) -> np.ndarray:
@@ -74,17 +82,6 @@ def expert_rear_state(scene: SimScene, t: int) -> np.ndarray:
     x, y = rear_from_centre(float(e.x[t]), float(e.y[t]), float(e.yaw[t]))
     kappa = float(np.interp(e.s[t], scene.route.s, scene.route.kappa))
     return np.array([x, y, float(e.yaw[t]), float(e.v[t]), math.atan(Limits().wheelbase * kappa)])
-
-
-def route_target(scene: SimScene, pose: np.ndarray, t: int) -> np.ndarray:
-    """The lidar-frame point ``[2]`` whose x decides the command at step ``t`` (module docstring, 1)."""
-    e, route = scene.expert, scene.route
-    t_last = (scene.keyframes - 1) * STEPS_PER_KEYFRAME
-    ahead = float(e.s[min(t + N_FUTURE * STEPS_PER_KEYFRAME, t_last)] - e.s[t])
-    cx, cy = centre_from_rear(*pose[:3])
-    s = float(path_arclength(route.xy, route.s, np.array([[cx, cy]]))[0]) + ahead
-    x, y, yaw = (float(v) for v in route.pose(s))
-    return global_to_lidar(lidar_xy(*rear_from_centre(x, y, yaw), yaw)[None], tuple(pose[:3]))[0]
 
 
 def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) -> np.ndarray:
@@ -99,20 +96,6 @@ def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) ->
     pts = np.stack([lidar_xy(*rear_from_centre(a, b, c), c) for a, b, c in zip(cx, cy, yaw)])
     loc = np.concatenate([np.zeros((1, 2)), global_to_lidar(pts, tuple(pose[:3]))])
     return np.diff(loc, axis=0)
-
-
-def path_arclength(path_xy: np.ndarray, path_s: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Arc length ``[K]`` of the nearest point of the polyline ``path_xy [J, 2]`` (arc lengths
-    ``path_s [J]``) to each point of ``xy [K, 2]`` (continuous: the foot on the nearest segment)."""
-    a, ab = path_xy[:-1], np.diff(path_xy, axis=0)
-    L2 = np.maximum((ab ** 2).sum(1), 1e-12)
-    out = []
-    for p in np.asarray(xy, float).reshape(-1, 2):
-        u = np.clip(((p - a) * ab).sum(1) / L2, 0.0, 1.0)
-        d2 = ((a + u[:, None] * ab - p) ** 2).sum(1)
-        j = int(np.argmin(d2))
-        out.append(path_s[j] + u[j] * (path_s[j + 1] - path_s[j]))
-    return np.asarray(out)
 
 
 @dataclass
@@ -131,39 +114,60 @@ def _replay_expert(scene: SimScene, ego: np.ndarray, accel: np.ndarray, first: i
         accel[j] = (scene.expert.v[j] - scene.expert.v[j - 1]) / DT if j > 0 else 0.0
 
 
-def _history_and_command(scene: SimScene, ego: np.ndarray, k: int, t: int) -> tuple:
-    """The planner's ego history (its last keyframes' lidar positions in the current lidar frame)
-    and driving command at keyframe ``k`` (step ``t``), as :func:`history_and_command` gives them."""
+def _history_and_commands(scene: SimScene, ego: np.ndarray, k: int, t: int) -> tuple[torch.Tensor, dict[str, int]]:
+    """The planner's ego history (its last keyframes' lidar positions in the current lidar frame,
+    as :func:`history_and_command` gives it) and every rule's driving command at keyframe ``k``
+    (step ``t``)."""
     pose = ego[t]
     past = [global_to_lidar(lidar_xy(*ego[j * STEPS_PER_KEYFRAME, :3])[None], tuple(pose[:3]))[0]
             for j in range(max(k - N_HISTORY, 0), k)]
-    return history_and_command(past, route_target(scene, pose, t))
+    his, _ = history_and_command(past, np.zeros(2))
+    return his, commands(scene, pose, expert_rear_state(scene, t), t)
+
+
+def _check_run_args(planner: Planner, agents_mode: str, inputs: Inputs | None, command: str) -> None:
+    if agents_mode not in AGENT_MODES:
+        raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
+    if command not in COMMAND_RULES:
+        raise UserError(f"--command {command!r} is not one of {', '.join(COMMAND_RULES)}")
+    if planner.needs_images and inputs is None:
+        raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
+
+
+def _start(scene: SimScene, t0: int, start_offset: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The ego's states ``[N, 5]`` (NaN after ``t0``) and accelerations ``[N]``: the log replayed up
+    to the start tick, the start moved by ``start_offset`` (lateral m, heading rad)."""
+    ego, accel = np.full((scene.n_steps, 5), np.nan), np.zeros(scene.n_steps)
+    _replay_expert(scene, ego, accel, 0, t0)
+    if any(start_offset):
+        ego[t0] = offset_pose(ego[t0], float(start_offset[0]), float(start_offset[1]))
+    return ego, accel
 
 
 def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", inputs: Inputs | None = None,
               limits: Limits = Limits(), gains: Gains = Gains(), first_keyframe: int = FIRST_KEYFRAME,
-              keep_front: bool = False, renderer: SceneRenderer | None = None) -> SceneRun:
+              keep_front: bool = False, renderer: SceneRenderer | None = None, command: str = "route_frame",
+              start_offset: tuple[float, float] = (0.0, 0.0)) -> SceneRun:
     """Drive ``planner`` through ``scene`` in closed loop (module docstring). ``inputs``: needed
     when ``planner.needs_images``; ``keep_front``: keep the front camera of every tick (for the GIF;
     rendered for it alone when the planner needs no images); ``renderer``: a prebuilt
-    :func:`scene_renderer` (else built here when needed)."""
-    if agents_mode not in AGENT_MODES:
-        raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
-    if planner.needs_images and inputs is None:
-        raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
+    :func:`scene_renderer` (else built here when needed); ``command``: the rule of the planner's
+    command (:data:`coirl.sim.command.COMMAND_RULES`); ``start_offset``: ``(lateral m, heading rad)``
+    of the start off the logged pose (left / counter-clockwise positive; the history keyframes stay
+    logged)."""
+    _check_run_args(planner, agents_mode, inputs, command)
     K, N = scene.keyframes, scene.n_steps
     k0 = min(max(int(first_keyframe), 0), K - 2)
     t0, t_end = k0 * STEPS_PER_KEYFRAME, (K - 1) * STEPS_PER_KEYFRAME
-    ego, accel = np.full((N, 5), np.nan), np.zeros(N)
-    _replay_expert(scene, ego, accel, 0, t0)
+    ego, accel = _start(scene, t0, start_offset)
     cats = [m.category for m in scene.movers]
     tracks = log_tracks(scene.agents, cats, N)
     log = log_tracks(scene.agents, cats, N) if agents_mode == "reactive" else tracks
     timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0}
-    run = SceneRun(scene, planner.name, agents_mode, t0, t_end, ego, accel, tracks, timing=timing)
-    sr = renderer
-    if sr is None and (planner.needs_images or keep_front):
-        sr = scene_renderer(scene, channels=CAMERAS if planner.needs_images else ("CAM_FRONT",))
+    run = SceneRun(scene, planner.name, agents_mode, t0, t_end, ego, accel, tracks, timing=timing, command=command,
+                   start_offset=(float(start_offset[0]), float(start_offset[1])))
+    sr = renderer if renderer is not None or not (planner.needs_images or keep_front) else \
+        scene_renderer(scene, channels=CAMERAS if planner.needs_images else ("CAM_FRONT",))
     l2i = lidar2img(inputs.calib, inputs.spec) if planner.needs_images else None
     P = inputs.spec.num_past_frames if planner.needs_images else 0
     views: dict[int, torch.Tensor] = {}
@@ -186,7 +190,9 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         t = k * STEPS_PER_KEYFRAME
         pose = ego[t]
         c0 = time.perf_counter()
-        ego_his, cmd = _history_and_command(scene, ego, k, t)
+        ego_his, cmds = _history_and_commands(scene, ego, k, t)
+        cmd = cmds[command]
+        run.commands.append(cmds)
         batch = {"ego_his_trajs": ego_his[None],
                  "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(cmd), 3).float()[None]}
         timing["batch"] += time.perf_counter() - c0

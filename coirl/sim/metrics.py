@@ -28,7 +28,8 @@ from coirl.datamodules.synth.expert import DRIVABLE_TOLERANCE
 from coirl.datamodules.synth.frames import centre_from_rear
 from coirl.datamodules.synth.traffic import DT
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
-from coirl.sim.loop import SceneRun, path_arclength
+from coirl.sim.command import path_arclength
+from coirl.sim.loop import SceneRun
 
 STOPPED_SPEED = 0.05  # m/s: an ego slower than this is not at fault for a collision, and has no TTC
 MIN_EXPERT_PROGRESS = 5.0  # m (NAVSIM's threshold)
@@ -43,6 +44,8 @@ COMFORT_WINDOW = 7  # samples (0.7 s) of the Savitzky-Golay derivative filter
 WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}  # NAVSIM's weighted average
 MULTIPLIERS = ("nc", "dac")
 STATIC_PREFIX = "movable_object."  # barriers, cones: the half-penalty class of nc
+BEFORE_CONTACT_S = 1.0  # s: a collision's agent is also described this long before the contact
+OFFROAD_KAPPA_WINDOW = 10.0  # m: the route's curvature at an off-road point is its largest |kappa| within +-this
 
 
 def _ego_boxes(run: SceneRun, sl: slice) -> tuple[np.ndarray, ...]:
@@ -52,10 +55,26 @@ def _ego_boxes(run: SceneRun, sl: slice) -> tuple[np.ndarray, ...]:
     return cx, cy, e[:, 2], e[:, 3], box_corners(cx, cy, e[:, 2], EGO_LENGTH, EGO_WIDTH)
 
 
+def _relative(run: SceneRun, a: int, t: int) -> tuple[float, float, float]:
+    """Agent ``a``'s box centre ``(forward m, left m)`` and heading (deg, wrapped to +-180) in the
+    ego box centre's frame at step ``t``."""
+    e = run.ego[t]
+    cx, cy = centre_from_rear(*e[:3])
+    dx, dy = run.tracks.x[a, t] - cx, run.tracks.y[a, t] - cy
+    c, s = math.cos(e[2]), math.sin(e[2])
+    return (float(c * dx + s * dy), float(-s * dx + c * dy),
+            math.degrees(math.remainder(float(run.tracks.yaw[a, t] - e[2]), 2 * math.pi)))
+
+
 def collisions(run: SceneRun) -> list[dict]:
     """Every agent the ego box overlaps, at its first contact: step, agent, category, ego speed,
     ``at_fault`` (the ego moves and the agent does not come from behind: its centre is not
-    behind the ego box's rear edge)."""
+    behind the ego box's rear edge), and what the failure taxonomy reads
+    (:mod:`coirl.sim.benchmark`): the agent's speed and width, its position ``rel_lon_m`` (forward),
+    ``rel_lat_m`` (left) and heading ``rel_heading_deg`` in the ego box's frame at the contact and
+    ``before_*`` the same :data:`BEFORE_CONTACT_S` earlier (``before_step``: that step, or the
+    closed loop's first, or the agent's first present step after it), whether it is a static
+    object (no path: barriers, cones, parked and stalled cars) and a parked car, and its tags."""
     sl = slice(run.t0, run.t_end + 1)
     cx, cy, yaw, v, eb = _ego_boxes(run, sl)
     tr = run.tracks
@@ -68,9 +87,21 @@ def collisions(run: SceneRun) -> list[dict]:
         n = int(np.argmax(hit[a]))
         u = (tr.x[a, run.t0 + n] - cx[n]) * math.cos(yaw[n]) + (tr.y[a, run.t0 + n] - cy[n]) * math.sin(yaw[n])
         rear = u < -EGO_LENGTH / 2
-        out.append({"step": run.t0 + n, "time_s": round((run.t0 + n) * DT, 2), "agent": int(a),
+        t = run.t0 + n
+        lo = max(t - int(round(BEFORE_CONTACT_S / DT)), run.t0)
+        tb = lo + int(np.argmax(tr.present[a, lo:t + 1]))
+        lon, lat, dyaw = _relative(run, int(a), t)
+        blon, blat, bdyaw = _relative(run, int(a), tb)
+        mover = run.scene.movers[a] if a < len(run.scene.movers) else None
+        out.append({"step": t, "time_s": round(t * DT, 2), "agent": int(a),
                     "category": tr.category[a], "ego_speed": float(v[n]), "from_behind": bool(rear),
-                    "at_fault": bool(v[n] >= STOPPED_SPEED and not rear)})
+                    "at_fault": bool(v[n] >= STOPPED_SPEED and not rear), "agent_speed": float(tr.v[a, t]),
+                    "agent_width": float(tr.size[a, 1]),
+                    "rel_lon_m": lon, "rel_lat_m": lat, "rel_heading_deg": dyaw, "before_step": tb,
+                    "before_lon_m": blon, "before_lat_m": blat, "before_heading_deg": bdyaw,
+                    "agent_static": bool(mover is not None and mover.path is None),
+                    "agent_parked": bool(mover is not None and mover.parked),
+                    "agent_tags": list(mover.tags) if mover is not None else []})
     return out
 
 
@@ -82,13 +113,37 @@ def no_collision_score(cols: list[dict]) -> float:
     return 0.5 if all(c["category"].startswith(STATIC_PREFIX) for c in fault) else 0.0
 
 
-def drivable_compliance(run: SceneRun) -> tuple[float, float]:
-    """(dac, fraction of steps inside): the ego box inside the drivable area (+ tolerance)."""
-    sl = slice(run.t0, run.t_end + 1)
-    *_, eb = _ego_boxes(run, sl)
+def drivable_inside(run: SceneRun) -> np.ndarray:
+    """``[T]`` bool over the steps ``t0..t_end``: the ego box inside the drivable area (+ tolerance)."""
+    *_, eb = _ego_boxes(run, slice(run.t0, run.t_end + 1))
     area = run.scene.world.drivable.buffer(DRIVABLE_TOLERANCE)
-    inside = shapely.contains(area, shapely.polygons(eb))
+    return np.asarray(shapely.contains(area, shapely.polygons(eb)), bool)
+
+
+def drivable_compliance(run: SceneRun, inside: np.ndarray | None = None) -> tuple[float, float]:
+    """(dac, fraction of steps inside): the ego box inside the drivable area (+ tolerance);
+    ``inside``: :func:`drivable_inside` when already computed."""
+    inside = drivable_inside(run) if inside is None else inside
     return float(inside.all()), float(inside.mean())
+
+
+def offroad_event(run: SceneRun, inside: np.ndarray) -> dict | None:
+    """The first step the ego box is outside the drivable area (``inside [T]``, from
+    :func:`drivable_inside`), or None: its step, the ego box centre's arc length along the route
+    and distance from it (m, left positive), and the route's curvature there (the largest
+    ``|kappa|`` within :data:`OFFROAD_KAPPA_WINDOW` m of that arc length, 1/m)."""
+    if inside.all():
+        return None
+    t = run.t0 + int(np.argmin(inside))
+    e = run.ego[t]
+    cx, cy = centre_from_rear(*e[:3])
+    r = run.scene.route
+    s = float(path_arclength(r.xy, r.s, np.array([[cx, cy]]))[0])
+    x, y, yaw = (float(v) for v in r.pose(s))
+    near = np.abs(r.s - s) <= OFFROAD_KAPPA_WINDOW
+    kappa = float(np.abs(r.kappa[near]).max()) if near.any() else float(abs(np.interp(s, r.s, r.kappa)))
+    return {"step": t, "time_s": round(t * DT, 2), "route_s": s,
+            "route_offset_m": float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y)), "route_abs_kappa": kappa}
 
 
 def progress(run: SceneRun) -> tuple[float, float, float]:
@@ -176,7 +231,8 @@ def pdm_score(m: dict) -> float:
 def scene_metrics(run: SceneRun) -> dict:
     """Every metric of one run (module docstring) plus its details."""
     cols = collisions(run)
-    dac, inside = drivable_compliance(run)
+    inside_steps = drivable_inside(run)
+    dac, inside = drivable_compliance(run, inside_steps)
     ep, ego_m, exp_m = progress(run)
     ttc = ttc_violations(run)
     c, ext = comfort(run)
@@ -184,7 +240,8 @@ def scene_metrics(run: SceneRun) -> dict:
     m["pdms"] = pdm_score(m)
     m.update({"collisions": len(cols), "at_fault_collisions": sum(c_["at_fault"] for c_ in cols),
               "drivable_fraction": inside, "progress_m": ego_m, "expert_progress_m": exp_m,
-              "ttc_violation_steps": int(ttc.sum()), "comfort_extremes": ext, "collision_events": cols})
+              "ttc_violation_steps": int(ttc.sum()), "comfort_extremes": ext, "collision_events": cols,
+              "offroad": offroad_event(run, inside_steps)})
     return m
 
 
