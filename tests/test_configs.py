@@ -107,7 +107,7 @@ def _took_effect(cli, config: str, extra: list[str]) -> None:
     from coirl import callbacks as cb
 
     final: dict[tuple, object] = {}
-    for path in config_bases(str(REPO / config)):
+    for path in dict.fromkeys(config_bases(str(REPO / config))):  # read once, where first named (as the CLI)
         final.update(_leaves(yaml.safe_load(Path(path).read_text()) or {}))
     skip = set(_leaves(yaml.safe_load(Path(TINY_YAML).read_text()))) | {
         tuple(a[2:].split(".")) for a in extra if a.startswith("--")} | {("data", "dataroot")}
