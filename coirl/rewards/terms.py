@@ -54,14 +54,22 @@ from torch import Tensor
 from coirl.config import UserError
 from coirl.geometry import (COLLISION_AGENTS, EGO_FORWARD_OFFSET, EGO_LENGTH, EGO_WIDTH, agent_mask, box_sample_points,
                             boxes_overlap, ego_boxes_from_plan, points_in_bev)
+from coirl.rewards.pdm import pdm_rewards
 
 _BOX_HEIGHT: float = 2.0  # fcl boxes are 3D: same height and z, so the test reduces to 2D
 
 
 @dataclass
 class RewardConfig:
-    """Which reward terms are on and how they are computed (see module docstring)."""
+    """Which reward terms are on and how they are computed (see module docstring).
 
+    ``kind``: ``"product"`` (default, the paper's eq. 3.3: the terms below) or ``"pdm"`` (the
+    closed-loop PDM score of :mod:`coirl.rewards.pdm`, with the ``ego_*`` sizes, ``map_samples``
+    and ``pdm_agents``, the agents its collision and TTC checks use; the other fields are unused).
+    """
+
+    kind: str = "product"  # "product" (paper eq. 3.3) or "pdm" (closed-loop score, coirl.rewards.pdm)
+    pdm_agents: str = "all"  # kind pdm: the agents of nc / ttc ("all": the sim's, barriers and cones at half penalty)
     imitation: bool = True
     imitation_on: str = "position"  # "position" (release) or "displacement" (paper eq. 3.3)
     collision: bool = True
@@ -86,6 +94,8 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         checks = {
+            "kind": (self.kind, ("product", "pdm")),
+            "pdm_agents": (self.pdm_agents, COLLISION_AGENTS),
             "imitation_on": (self.imitation_on, ("position", "displacement")),
             "collision_box": (self.collision_box, ("oriented", "metric", "raster")),
             "collision_agents": (self.collision_agents, COLLISION_AGENTS),
@@ -222,7 +232,9 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
     Returns:
         dict of ``[B, M, n]`` float tensors: ``'reward'`` (masked product) and
         each enabled term among ``'imitation'``, ``'collision'``, ``'map'``,
-        ``'range'`` (unmasked).
+        ``'range'`` (unmasked); with ``cfg.kind == "pdm"``, the PDMS spread over the
+        logged steps and the sub-scores ``nc``, ``dac``, ``ep``, ``ttc``, ``comfort``,
+        ``pdms`` (:func:`coirl.rewards.pdm.pdm_rewards`).
     """
     cfg = cfg or RewardConfig()
     _require(batch, ("ego_fut_trajs", "ego_fut_masks"), "compute_rewards")
@@ -233,6 +245,10 @@ def compute_rewards(traj: Tensor, batch: dict, cfg: RewardConfig | None = None) 
         raise ValueError(
             f"compute_rewards: ego_fut_trajs {tuple(expert.shape)} does not match traj {tuple(traj.shape)} (want [B, n, 2])"
         )
+    if cfg.kind == "pdm":
+        _require(batch, ("agent_fut_boxes", "agent_fut_masks", "agent_valid", "agent_cls", "drivable_bev"),
+                 "compute_rewards (model.reward.kind pdm)")
+        return pdm_rewards(traj, batch, cfg)
     mask = batch["ego_fut_masks"].to(traj)
     pos = traj.cumsum(dim=-2)  # [B, M, n, 2]
     pos_e = expert.cumsum(dim=-2)  # [B, n, 2]

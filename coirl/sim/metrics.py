@@ -1,4 +1,6 @@
-"""Closed-loop metrics of one scene and their summary (formulas: ``docs/closed_loop.md``).
+"""Closed-loop metrics of one scene and their summary (formulas: ``docs/closed_loop.md``; the
+thresholds, comfort bounds and score formula are :mod:`coirl.pdm`, shared with the training
+reward of kind ``pdm``, :mod:`coirl.rewards.pdm`).
 
 All terms are evaluated at 10 Hz over the closed-loop steps ``t0..t_end`` on the ego box
 (``EGO_LENGTH x EGO_WIDTH``, centred ``EGO_BOX_OFFSET`` ahead of the rear axle) and the agents'
@@ -28,21 +30,13 @@ from coirl.datamodules.synth.expert import DRIVABLE_TOLERANCE
 from coirl.datamodules.synth.frames import centre_from_rear
 from coirl.datamodules.synth.traffic import DT
 from coirl.geometry import EGO_LENGTH, EGO_WIDTH, box_corners, quads_overlap
+from coirl.pdm import (COMFORT, COMFORT_WINDOW, MIN_EXPERT_PROGRESS, MULTIPLIERS, STATIC_NC,  # noqa: F401
+                       STOPPED_SPEED, TTC_HORIZON, TTC_STEP, WEIGHTS, comfort_extremes, is_comfortable, pdm_score,
+                       ttc_offsets)
+from coirl.pdm import savgol_derivative as _savgol
 from coirl.sim.command import path_arclength
 from coirl.sim.loop import SceneRun
 
-STOPPED_SPEED = 0.05  # m/s: an ego slower than this is not at fault for a collision, and has no TTC
-MIN_EXPERT_PROGRESS = 5.0  # m (NAVSIM's threshold)
-TTC_HORIZON = 1.0  # s
-TTC_STEP = 0.1  # s
-# nuPlan's ego_is_comfortable bounds (also NAVSIM's), SI units
-COMFORT = {
-    "min_lon_accel": -4.05, "max_lon_accel": 2.40, "max_abs_lat_accel": 4.89, "max_abs_yaw_rate": 0.95,
-    "max_abs_yaw_accel": 1.93, "max_abs_lon_jerk": 4.13, "max_abs_mag_jerk": 8.37,
-}
-COMFORT_WINDOW = 7  # samples (0.7 s) of the Savitzky-Golay derivative filter
-WEIGHTS = {"ep": 5.0, "ttc": 5.0, "comfort": 2.0}  # NAVSIM's weighted average
-MULTIPLIERS = ("nc", "dac")
 STATIC_PREFIX = "movable_object."  # barriers, cones: the half-penalty class of nc
 BEFORE_CONTACT_S = 1.0  # s: a collision's agent is also described this long before the contact
 OFFROAD_KAPPA_WINDOW = 10.0  # m: the route's curvature at an off-road point is its largest |kappa| within +-this
@@ -110,7 +104,7 @@ def no_collision_score(cols: list[dict]) -> float:
     fault = [c for c in cols if c["at_fault"]]
     if not fault:
         return 1.0
-    return 0.5 if all(c["category"].startswith(STATIC_PREFIX) for c in fault) else 0.0
+    return STATIC_NC if all(c["category"].startswith(STATIC_PREFIX) for c in fault) else 0.0
 
 
 def drivable_inside(run: SceneRun) -> np.ndarray:
@@ -167,7 +161,7 @@ def ttc_violations(run: SceneRun) -> np.ndarray:
     T = len(cx)
     if tr.n_agents == 0:
         return np.zeros(T, bool)
-    tau = np.arange(1, int(round(TTC_HORIZON / TTC_STEP)) + 1) * TTC_STEP  # [k]
+    tau = ttc_offsets()  # [k]
     ex = cx[:, None] + v[:, None] * tau * np.cos(yaw)[:, None]
     ey = cy[:, None] + v[:, None] * tau * np.sin(yaw)[:, None]
     ef = box_corners(ex, ey, np.broadcast_to(yaw[:, None], ex.shape), EGO_LENGTH, EGO_WIDTH)  # [T, k, 4, 2]
@@ -186,46 +180,17 @@ def ttc_violations(run: SceneRun) -> np.ndarray:
 
 def savgol_derivative(x: np.ndarray, deriv: int, window: int = COMFORT_WINDOW, order: int = 3,
                       dt: float = DT) -> np.ndarray:
-    """``deriv``-th time derivative ``[T]`` of samples ``x [T]`` by Savitzky-Golay: a degree-``order``
-    least-squares polynomial over each ``window``-sample window (the first / last window's
-    polynomial at the ends, as ``scipy.signal.savgol_filter(mode="interp")``)."""
-    n = len(x)
-    w = min(window, n if n % 2 else n - 1)
-    if w <= order:
-        return np.gradient(x, dt) if deriv == 1 else np.gradient(np.gradient(x, dt), dt)
-    h = w // 2
-    z = np.arange(-h, h + 1, dtype=float)
-    coef = np.lib.stride_tricks.sliding_window_view(np.asarray(x, float), w) @ np.linalg.pinv(
-        np.vander(z, order + 1, increasing=True)).T  # [n - 2h, order + 1]: polynomial per centre
-    c = np.clip(np.arange(n), h, n - 1 - h)
-    off = (np.arange(n) - c).astype(float)
-    k = np.arange(order + 1)
-    fall = np.where(k >= deriv, np.array([math.perm(int(i), deriv) for i in k], float), 0.0)
-    powers = off[:, None] ** np.maximum(k - deriv, 0)
-    return (coef[c - h] * fall * powers).sum(1) / dt ** deriv
+    """:func:`coirl.pdm.savgol_derivative` at the sim's 10 Hz by default."""
+    return _savgol(x, deriv, dt, window, order)
 
 
-def comfort(run: SceneRun) -> tuple[float, dict[str, float]]:
+def comfort(run: SceneRun, dt: float = DT) -> tuple[float, dict[str, float]]:
     """(1 iff every :data:`COMFORT` bound holds at every step, the extreme values) from the ego's
-    speed and heading at 10 Hz (Savitzky-Golay derivatives, window :data:`COMFORT_WINDOW`, order 3)."""
+    speed and heading sampled every ``dt`` s (Savitzky-Golay derivatives, window :data:`COMFORT_WINDOW`,
+    order 3; :func:`coirl.pdm.comfort_extremes`)."""
     e = run.ego[run.t0:run.t_end + 1]
-    v, yaw = e[:, 3], np.unwrap(e[:, 2])
-    lon_a, lon_j = savgol_derivative(v, 1), savgol_derivative(v, 2)
-    yaw_r, yaw_a = savgol_derivative(yaw, 1), savgol_derivative(yaw, 2)
-    lat_a = v * yaw_r
-    lat_j = np.gradient(lat_a, DT)
-    ext = {"min_lon_accel": float(lon_a.min()), "max_lon_accel": float(lon_a.max()),
-           "max_abs_lat_accel": float(np.abs(lat_a).max()), "max_abs_yaw_rate": float(np.abs(yaw_r).max()),
-           "max_abs_yaw_accel": float(np.abs(yaw_a).max()), "max_abs_lon_jerk": float(np.abs(lon_j).max()),
-           "max_abs_mag_jerk": float(np.hypot(lon_j, lat_j).max())}
-    ok = all(ext[k] >= b if k.startswith("min") else ext[k] <= b for k, b in COMFORT.items())
-    return float(ok), ext
-
-
-def pdm_score(m: dict) -> float:
-    """``nc * dac * (5 ep + 5 ttc + 2 comfort) / 12``."""
-    avg = sum(WEIGHTS[k] * m[k] for k in WEIGHTS) / sum(WEIGHTS.values())
-    return float(np.prod([m[k] for k in MULTIPLIERS]) * avg)
+    ext = comfort_extremes(e[:, 3], np.unwrap(e[:, 2]), dt)
+    return float(is_comfortable(ext)), ext
 
 
 def scene_metrics(run: SceneRun) -> dict:
