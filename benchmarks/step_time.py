@@ -6,6 +6,12 @@ imagination, critic, rewards) and the deployed-planner latency ratio.
 Paper: 2.0 (Table "Training time"); target: at most 1.3.
 
     python benchmarks/step_time.py [--sizes demo paper] [--steps 5] [--perceptions cameras privileged blind]
+                                   [--horizons 1 2 4]
+
+``--horizons``: CoIRL-AD with ``model.imagination_horizon`` H (issue 31: G chains of H re-plans in
+the world model), each H interleaved with LAW and H = 1 in the same rounds; one line
+``step_time_ratio_<size>_H<h>`` each. ``--sizes tiny`` is a size for checking that the script
+runs (seconds on a CPU), no figure to report.
 
 ``--perceptions``: also time LAW and CoIRL-AD with ``model.perception`` privileged / blind (no
 image backbone; docs/perception.md) in the same interleaved rounds, each beside the camera path
@@ -49,6 +55,8 @@ from coirl.module import CoIRLModule  # noqa: E402
 from tests.batch_factory import make_batch  # noqa: E402
 
 SIZES = {
+    "tiny": dict(backbone="small_cnn", small_cnn_channels=(8, 16), embed_dims=16, num_heads=2, ffn_dims=32,
+                 dropout=0.0, queries_per_view=1, depth_bins=4, group_size=4, wm_layers=1, critic_layers=1),
     "demo": dict(backbone="small_cnn", small_cnn_channels=(16, 32, 64, 96), embed_dims=64, num_heads=4, ffn_dims=128,
                  dropout=0.0, queries_per_view=4, depth_bins=8, group_size=32),
     "paper": dict(backbone="swin_t", embed_dims=256, num_heads=8, ffn_dims=1024, dropout=0.1, queries_per_view=6,
@@ -74,9 +82,10 @@ def one_step(m: CoIRLModule, opts: list[torch.optim.Optimizer], batch: dict) -> 
     sync()
 
 
-def build(kind: str, size: dict, perception: str = "cameras") -> tuple[CoIRLModule, list]:
+def build(kind: str, size: dict, perception: str = "cameras", horizon: int = 1) -> tuple[CoIRLModule, list]:
     torch.manual_seed(0)
-    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", perception=perception, **size).to(DEVICE)
+    m = CoIRLModule(strategy="pure_il" if kind == "law" else "decoupled", perception=perception,
+                    imagination_horizon=horizon, **size).to(DEVICE)
     opts, _ = m.configure_optimizers()
     return m, opts
 
@@ -430,6 +439,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5, help="throughput: interleaved steps per demo setting")
     ap.add_argument("--compile", action="store_true", help="throughput: add torch.compile settings (slow to build)")
     ap.add_argument("--crop-height", type=int, default=80, help="throughput: image height of the sky-crop settings")
+    ap.add_argument("--horizons", nargs="+", type=int, default=[1],
+                    help="model.imagination_horizon values of CoIRL-AD timed against LAW (1 always included)")
     ap.add_argument("--perceptions", nargs="+", default=["cameras"], choices=["cameras", "privileged", "blind"],
                     help="model.perception kinds timed beside the camera path (LAW and CoIRL-AD each)")
     args = ap.parse_args()
@@ -454,11 +465,14 @@ def main() -> None:
                     print(f"step_speedup_{perc}_{kind}_{size}: {med_p[('cameras', kind)] / med_p[(perc, kind)]:.2f}")
         law, law_opt = build("law", SIZES[size])
         coirl, coirl_opt = build("coirl", SIZES[size])
-        for m, o in ((law, law_opt), (coirl, coirl_opt)):
+        runs = {"law": (law, law_opt), "coirl": (coirl, coirl_opt)}
+        for hz in sorted(set(args.horizons) - {1}):
+            runs[f"coirl_H{hz}"] = build("coirl", SIZES[size], horizon=hz)
+        for m, o in runs.values():
             one_step(m, o, batch)  # warm-up
-        times = {"law": [], "coirl": []}
+        times = {name: [] for name in runs}
         for _ in range(args.steps):
-            for name, (m, o) in (("law", (law, law_opt)), ("coirl", (coirl, coirl_opt))):
+            for name, (m, o) in runs.items():
                 t0 = time.perf_counter()
                 one_step(m, o, batch)
                 times[name].append(time.perf_counter() - t0)
@@ -466,6 +480,14 @@ def main() -> None:
         ratios[size] = med["coirl"] / med["law"]
         print(f"[{size}] batch {bsz}, images {w}x{h}, {args.steps} interleaved steps on {DEVICE.type}")
         print(f"[{size}] LAW step {med['law'] * 1e3:.1f} ms, CoIRL-AD step {med['coirl'] * 1e3:.1f} ms, ratio {ratios[size]:.3f}")
+        for name in runs:
+            if name.startswith("coirl_H"):
+                print(f"[{size}] CoIRL-AD imagination_horizon {name[7:]}: step {med[name] * 1e3:.1f} ms, "
+                      f"ratio to LAW {med[name] / med['law']:.3f}")
+        if len(runs) > 2:
+            for hz in sorted(set(args.horizons) | {1}):
+                key = "coirl" if hz == 1 else f"coirl_H{hz}"
+                print(f"step_time_ratio_{size}_H{hz}: {med[key] / med['law']:.3f}")
         coirl.eval()
         law.eval()
         with torch.no_grad():

@@ -21,6 +21,10 @@ gradient (:mod:`coirl.rl.sampling`). Note, in the paper's design too: V(s) is on
 sample, constant within a group, so the group z-score removes it; the learning critic reaches
 the actor only through its EMA copy V_ref on imagined states.
 
+``imagination_horizon`` H (issue 31, default 1 = the paper's step): with H > 1 the RL actor
+re-plans H times in the world model (:mod:`coirl.rl.imagination`), the rewards score the
+executed trajectory and V_ref bootstraps gamma^H at each chain's end (docs/imagination.md).
+
 The hyperparameters come as the module's ``hparams`` mapping (the keys read are named where used).
 """
 
@@ -36,7 +40,7 @@ from torch import Tensor, nn
 from coirl.config import UserError
 from coirl.rewards import RewardConfig, compute_rewards
 from coirl.rl import advantages as adv_fns
-from coirl.rl import instruments
+from coirl.rl import imagination, instruments
 from coirl.rl import losses as L
 from coirl.rl.sampling import LOG_PROBS, gaussian_log_prob, naive_sample, step_aware_sample
 from coirl.strategy import Strategy
@@ -64,6 +68,10 @@ class Rollout:
     PPO-lite) or None, ``rewards [B, K, G, n]`` and ``returns [B, K, G]`` (their sum),
     ``state [B, N_t, D]`` (the RL actor's detached tokens), ``imagined [B, N_t, D]`` (the world
     model's prediction of ``state`` from the actor's frame T-3, ``critic_on_imagined``) or None.
+    With ``imagination_horizon`` H > 1 (issue 31, :mod:`coirl.rl.imagination`): ``plans [B, K,
+    G, H, n, 2]`` the chains' re-plans, ``actions`` the executed trajectory that the rewards
+    scored, ``end_state [B, K, G, N_t, D]`` the chain's last imagined state s_H and ``logp`` the
+    sum over the H plans; H = 1: ``plans`` and ``end_state`` None.
     """
 
     actions: Tensor
@@ -74,6 +82,9 @@ class Rollout:
     returns: Tensor
     state: Tensor
     imagined: Tensor | None = None
+    plans: Tensor | None = None
+    end_state: Tensor | None = None
+    horizon: int = 1
 
 
 # ------------------------------------------------------------------------------------- IL side
@@ -107,6 +118,9 @@ def il_objective(world_model: nn.Module, batch: dict, cur: dict, prev: dict, hp:
 def dreaming_critic(nets: Nets, ro: Rollout, hp: Mapping) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
     """A_cri = z-score_G(R + gamma V_ref(WM(s, tau_g)) - V(s)) and L_cri = (V(s) - target)^2 (paper s.3.3).
 
+    With H = ``ro.horizon`` > 1 (issue 31) the bootstrap is gamma^H V_ref(s_H) of each chain's
+    last imagined state ``ro.end_state``; H = 1 imagines the one step here.
+
     With ``critic_on_imagined`` (ours, issue 24) the critic also learns the same target on the
     imagined version of s: ``WM(s_{T-3}, tau_{T-3})`` of the RL actor's logged transition
     (``ro.imagined``), so that V_ref is trained on the kind of state it scores in the advantage.
@@ -117,14 +131,19 @@ def dreaming_critic(nets: Nets, ro: Rollout, hp: Mapping) -> tuple[Tensor, Tenso
     state = ro.state
     v_s = nets.critic(state)  # [B]
     with torch.no_grad():
-        s_next = nets.world_model(state.unsqueeze(1).unsqueeze(1).expand(B, K, G, *state.shape[1:]), ro.actions)
+        if ro.end_state is None:
+            s0 = state.unsqueeze(1).unsqueeze(1).expand(B, K, G, *state.shape[1:])
+            s_next = imagination.imagine(nets.world_model, s0, ro.actions.unsqueeze(-3))[0][..., -1, :, :]
+        else:
+            s_next = ro.end_state
         v_next = nets.reference_critic(s_next)  # [B, K, G]
-    a = adv_fns.adcgs(ro.returns, v_s.detach(), v_next, hp["gamma"], unbiased=hp["pg_estimator"] == "release")
+    gamma = hp["gamma"] ** ro.horizon
+    a = adv_fns.adcgs(ro.returns, v_s.detach(), v_next, gamma, unbiased=hp["pg_estimator"] == "release")
     cri = hp["critic_weight"] * L.critic_loss(v_s, a["target"])
     if ro.imagined is not None:
         cri = cri + hp["critic_weight"] * L.critic_loss(nets.critic(ro.imagined), a["target"])
     diag = {"v_s": v_s.mean(), "v_ref_next": v_next.mean(),
-            **instruments.critic_signal(ro.returns, v_next, hp["gamma"], a["advantage"].detach())}
+            **instruments.critic_signal(ro.returns, v_next, gamma, a["advantage"].detach())}
     return a["advantage"], cri, diag
 
 
@@ -187,11 +206,13 @@ RL_METHODS: dict[str, Callable[..., RLTerms]] = {"adcgs": adcgs, "pggs": pggs, "
 CRITIC_METHODS: tuple[str, ...] = ("adcgs", "ppo_lite", "cql")  # the RL methods that read a critic
 
 
-def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: RewardConfig, hp: Mapping
-            ) -> tuple[Rollout, Tensor, dict[str, Tensor]]:
+def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: RewardConfig, hp: Mapping,
+            actor: nn.Module | None = None) -> tuple[Rollout, Tensor, dict[str, Tensor]]:
     """Group sampling from the RL actor's policy (or PPO-lite's behaviour policy) and the rewards of
     every sample (paper s.3.3). Returns (rollout, per-step rewards ``[B, K, G, n]``, diagnostics).
-    Reads ``sampling``, ``pg_estimator``, ``group_size``."""
+    Reads ``sampling``, ``pg_estimator``, ``group_size``, ``imagination_horizon`` H (default 1).
+    With H > 1 the samples start G chains of H re-plans of the RL ``actor`` in the world model
+    (:func:`coirl.rl.imagination.imagined_chains`) and the rewards score the executed trajectory."""
     mu, sigma = cur["mu"], cur["sigma"]
     B, n, _ = mu.shape
     sampler = SAMPLERS[hp["sampling"]]
@@ -213,6 +234,23 @@ def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: 
         logp_old, logp, logp_steps = None, s["logp"], s["logp_steps"]
     actions = s["actions"]  # [B, K, G, n, 2]; logp [B, K, G]
     K, G = actions.shape[1], actions.shape[2]
+    H, plans, end_state = int(hp.get("imagination_horizon", 1)), None, None
+    if H > 1:  # issue 31: re-plan H times in the world model; the executed trajectory is what is scored
+        if actor is None:
+            raise ValueError("rollout: model.imagination_horizon > 1 needs the RL actor to re-plan")
+        cmd = batch["ego_fut_cmd"]
+        ego = planner.ego_input(cur["frames"], batch.get("ego_his_trajs")) if "frames" in cur else None
+        ego = None if ego is None else ego.detach()  # frame T's ego status / motion, held along the chain
+
+        def policy(tokens: Tensor) -> tuple[Tensor, Tensor]:
+            reps = tokens.shape[0] // B
+            out = actor.plan(tokens, cmd.repeat_interleave(reps, dim=0),
+                             None if ego is None else ego.repeat_interleave(reps, dim=0))
+            return out["mu"], out["sigma"]
+
+        chains = imagination.imagined_chains(nets.world_model, policy, cur["tokens"].detach(), actions, logp, H)
+        plans, end_state, logp = chains["plans"], chains["end_state"], chains["logp"]
+        actions = imagination.executed_trajectory(plans)[1]
     terms = compute_rewards(actions.reshape(B, K * G, n, 2), batch, reward_cfg)
     rewards = terms["reward"].reshape(B, K, G, n)
     returns = rewards.sum(-1)  # [B, K, G]
@@ -225,19 +263,23 @@ def rollout(planner: nn.Module, nets: Nets, batch: dict, cur: dict, reward_cfg: 
     }
     if "collision" in terms:
         diag.update(instruments.collision_signal(terms["collision"].reshape(B, K, G, n)))
-    return Rollout(actions, logp, logp_steps, logp_old, rewards, returns, cur["tokens"].detach()), rewards, diag
+    ro = Rollout(actions, logp, logp_steps, logp_old, rewards, returns, cur["tokens"].detach(), plans=plans,
+                 end_state=end_state, horizon=H)
+    return ro, rewards, diag
 
 
 def rl_objective(planner: nn.Module, nets: Nets, batch: dict, cur: dict, prev: dict | None, reward_cfg: RewardConfig,
-                 hp: Mapping) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+                 hp: Mapping, actor: nn.Module | None = None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """L_RL = rl_weight L_act + critic_weight L_cri + rl_weight beta L_bc (paper s.3.3) of the RL
     actor's output ``cur`` (and, with ``prev``, beta L_bc on frame T-3).
 
     Returns (the weighted parts ``act``, ``cri``, ``bc``, ``bc_prev``; diagnostics). Reads
     ``rl_method``, ``rl_weight``, ``beta``, ``pg_estimator``, ``prev_frame_loss``,
-    ``critic_on_imagined`` and what :func:`rollout` and the method read.
+    ``critic_on_imagined``, ``imagination_horizon`` (H > 1: ``actor`` re-plans, see :func:`rollout`)
+    and what :func:`rollout` and the method read.
     """
-    ro, _, diag = rollout(planner, nets, batch, cur, reward_cfg, hp)
+    imagination.check_horizon(hp, cur["mu"].shape[1])
+    ro, _, diag = rollout(planner, nets, batch, cur, reward_cfg, hp, actor)
     if hp["critic_on_imagined"]:
         if prev is None:
             raise UserError("model.critic_on_imagined needs the RL actor's frame T-3: model.prev_frame_loss true")
@@ -290,8 +332,14 @@ def training_objective(planner: nn.Module, nets: Nets, strategy: Strategy, batch
         parts["wm_rl"] = hp["alpha"] * wm_loss(nets.world_model, outs[strategy.rl], rl_prev_detached, state_grad=False)
     if rl_on:
         rl_parts, diag = rl_objective(planner, nets, batch, outs[strategy.rl], prev.get(rl_prev) if rl_prev else None,
-                                      reward_cfg, hp)
+                                      reward_cfg, hp, planner.actors[strategy.rl])
         parts.update(rl_parts)
     for name in prev:  # the world model's one-step error on each actor's own logged transition
         diag[f"wm_error_{name}"] = instruments.world_model_error(nets.world_model, prev[name], outs[name])
+    horizon = int(hp.get("imagination_horizon", 1))
+    if horizon > 1 and strategy.il in prev:  # issue 31: how the world model's error grows along the IL actor's chain
+        il_out = outs[strategy.il]
+        ego = planner.ego_input(il_out["frames"], batch.get("ego_his_trajs")) if "frames" in il_out else None
+        diag.update(instruments.world_model_drift(nets.world_model, planner.actors[strategy.il], prev[strategy.il],
+                                                  il_out, batch["ego_fut_cmd"], horizon, ego))
     return parts, diag, outs

@@ -16,6 +16,8 @@ Per sampled step i (step-aware groups: group i samples step i; naive sampling: o
 - ``adv_corr_pggs``: the correlation over a group of the ADCGS advantage with the plain
   z-scored return (PGGS) on the same samples; 1 means the dreaming critic changes nothing.
 - ``sigma_floor_share``: the share of (sample, step) sigmas at the lower bound ``sigma_min``.
+- ``wm_chain_*`` (``imagination_horizon`` > 1): the world model's error along the IL actor's
+  imagined chain (:func:`world_model_drift`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from coirl.rl import imagination
 from coirl.rl.advantages import group_zscore
 
 
@@ -72,3 +75,42 @@ def world_model_error(world_model: torch.nn.Module, prev: dict, cur: dict) -> Te
     finally:
         world_model.train(was)
     return ((pred - cur["tokens"].detach()) ** 2).mean()
+
+
+@torch.no_grad()
+def world_model_drift(world_model: torch.nn.Module, actor: torch.nn.Module, prev: dict, cur: dict, cmd: Tensor,
+                      horizon: int, ego: Tensor | None = None) -> dict[str, Tensor]:
+    """How the world model's error grows when it is applied to its own output (issue 31), on the
+    IL actor's chains: eval mode (no dropout, no random draw), no gradient.
+
+    Chain A starts at the logged ``s_{T-3}`` (``prev["tokens"] [B, N_t, D]``) with the logged plan
+    ``mu_{T-3}``, chain B at the logged ``s_T`` (``cur["tokens"]``); both then re-plan with the
+    actor's mean plan (command ``cmd [B, n_modes]`` and ego input ``ego [B, k]`` or None of frame
+    T, held along the chain) at each imagined state, for
+    ``horizon`` H steps. A_k and B_{k-1} both stand for the state k - 1 world-model steps after
+    T. The batch holds no logged frame after T, so only step 1 meets a real frame:
+
+    - ``wm_chain_error_step1``: MSE(A_1, s_T), the one-step error on the real transition;
+    - ``wm_chain_gap_step{k}``, k = 2 .. H: MSE(A_k, B_{k-1}), what the first step's error has
+      become after k - 1 further world-model steps (the gap between imagining from an imagined
+      and from the real state; it says nothing of B's own error);
+    - ``wm_chain_copy_error``: MSE(s_{T-3}, s_T), a copy predictor's error, for scale.
+    """
+    was = world_model.training, actor.training
+    world_model.eval()
+    actor.eval()
+    try:
+        def plan(first: Tensor | None):
+            return lambda k, s: first if (k == 0 and first is not None) else actor.plan(s, cmd, ego)["mu"]
+
+        s_prev, s_cur = prev["tokens"].detach(), cur["tokens"].detach()
+        a = imagination.imagine(world_model, s_prev, plan(prev["mu"].detach()), horizon)[0]  # [B, H+1, N_t, D]
+        b = imagination.imagine(world_model, s_cur, plan(None), horizon - 1)[0] if horizon > 1 else None
+    finally:
+        world_model.train(was[0])
+        actor.train(was[1])
+    out = {"wm_chain_error_step1": ((a[:, 1] - s_cur) ** 2).mean(),
+           "wm_chain_copy_error": ((s_prev - s_cur) ** 2).mean()}
+    for k in range(2, horizon + 1):
+        out[f"wm_chain_gap_step{k}"] = ((a[:, k] - b[:, k - 1]) ** 2).mean()
+    return out
