@@ -291,12 +291,8 @@ class PlannerModule(nn.Module):
         self.hparams = {"strategy": "decoupled"}
         self.logged: dict = {}
 
-    @property
-    def device(self) -> torch.device:
-        return torch.device("cpu")
-
-    def log_dict(self, d, **kw) -> None:
-        self.logged.update(d)
+    device = FakeModule.device
+    log_dict = FakeModule.log_dict
 
 
 def _heldout_score(planner: nn.Module, actor: str, batches: list[dict], k: int) -> float:
