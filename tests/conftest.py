@@ -46,3 +46,29 @@ def composed_config(*configs: str, extra: tuple[str, ...] = ()) -> dict:
         group, key = target.split(".")
         cfg[group].pop(key)
     return cfg
+
+
+# The suite's longest tests (each 15-60 s on 2 cores, `--durations`), run first: pytest-xdist hands
+# tests out in collection order, so a long test collected last stretched the run by its length
+# while the other worker sat idle (6 min 3 s against 5 min of work per worker, 2026-12-21).
+HEAVY_FIRST = (
+    "tests/test_export.py::test_onnx_planner_over_the_inline_limit",
+    "tests/test_export.py::test_onnx_planner_is_one_file",
+    "tests/test_mutations.py::",
+    "tests/test_gpu_check.py::",
+    "tests/test_demo_world.py::test_demo_preset_command_shares",
+    "tests/test_resume.py::",
+    "tests/test_ddp.py::",
+    "tests/test_export.py::test_exported_planner_matches",
+    "tests/test_rewards.py::test_rewards_and_metrics_do_not_import_each_other",
+    "tests/test_release_batch.py::test_two_ranks",
+    "tests/test_experiments.py::test_runner_writes",
+)
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    """Longest first (:data:`HEAVY_FIRST`, in its order), the rest in collection order."""
+    def rank(item) -> int:
+        return next((i for i, p in enumerate(HEAVY_FIRST) if item.nodeid.startswith(p)), len(HEAVY_FIRST))
+
+    items[:] = sorted(items, key=rank)  # stable: same order on every worker
