@@ -216,14 +216,16 @@ def _load_devkit(dataroot: str, version: str, prep: dict) -> None:
                   prep=prep, maps={})
 
 
-def _layer_index(location: str, layer: str):
-    """(STRtree, geometries) of one map layer's records, global frame, built once per process."""
-    maps = _STATE["maps"]
+def _layer_index(location: str, layer: str, maps: dict | None = None, dataroot: str | None = None):
+    """(STRtree, geometries) of one map layer's records, global frame, built once per process
+    (in ``maps`` of ``dataroot``; by default the loaded devkit's)."""
+    maps = _STATE["maps"] if maps is None else maps
     if (location, layer) not in maps:
         from nuscenes.map_expansion.map_api import NuScenesMap
 
         if location not in maps:
-            maps[location] = NuScenesMap(dataroot=_STATE["key"][0], map_name=location)
+            maps[location] = NuScenesMap(dataroot=str(_STATE["key"][0] if dataroot is None else dataroot),
+                                         map_name=location)
         nmap = maps[location]
         geoms = []
         for rec in getattr(nmap, layer):
@@ -238,7 +240,8 @@ def _layer_index(location: str, layer: str):
     return maps[(location, layer)]
 
 
-def _map_in_window(location: str, layers: list[str], lidar_to_global: np.ndarray):
+def _map_in_window(location: str, layers: list[str], lidar_to_global: np.ndarray, maps: dict | None = None,
+                   dataroot: str | None = None):
     """Union of the layers' polygons in the lidar frame, clipped to the BEV window (or None)."""
     g2l = np.linalg.inv(lidar_to_global)
     centre = lidar_to_global[:2, 3]
@@ -250,7 +253,7 @@ def _map_in_window(location: str, layers: list[str], lidar_to_global: np.ndarray
     window = box(-BEV_RANGE, -BEV_RANGE, BEV_RANGE, BEV_RANGE)
     parts = []
     for layer in layers:
-        tree, geoms = _layer_index(location, layer)
+        tree, geoms = _layer_index(location, layer, maps, dataroot)
         for i in tree.query(query, predicate="intersects"):
             clipped = affinity.affine_transform(geoms[i], params).intersection(window)
             if not clipped.is_empty:
@@ -258,6 +261,19 @@ def _map_in_window(location: str, layers: list[str], lidar_to_global: np.ndarray
     if not parts:
         return None
     return shapely.unary_union(parts)
+
+
+def map_geometry(location: str, layers: list[str], fallback_layers: list[str], lidar_to_global: np.ndarray,
+                 maps: dict | None = None, dataroot: str | None = None) -> tuple:
+    """(the map in the lidar frame of ``lidar_to_global [4, 4]``, clipped to the BEV window, or None;
+    whether ``fallback_layers`` gave it): ``layers`` first, the fallback where they leave it empty.
+    ``maps`` / ``dataroot``: where the layers' indexes live (default: the loaded devkit's); the
+    cache and ``coirl sim``'s privileged batch (:mod:`coirl.sim.batch`) both rasterise this."""
+    geom = _map_in_window(location, layers, lidar_to_global, maps, dataroot)
+    if geom is not None and not geom.is_empty:
+        return geom, False
+    return (_map_in_window(location, fallback_layers, lidar_to_global, maps, dataroot) if fallback_layers
+            else None), True
 
 
 # ----------------------------------------------------------------------------- one scene
@@ -389,11 +405,7 @@ def prepare_scene(scene_token: str) -> dict:
             count += 1
         rec["agent_count"].append(count)
         # map
-        geom = _map_in_window(location, prep["map_layers"], l2g[idx])
-        fallback = False
-        if geom is None or geom.is_empty:
-            geom = _map_in_window(location, prep["fallback_layers"], l2g[idx]) if prep["fallback_layers"] else None
-            fallback = True
+        geom, fallback = map_geometry(location, prep["map_layers"], prep["fallback_layers"], l2g[idx])
         rings = 0
         for poly in polygons_of(geom):
             for ring, hole in [(poly.exterior, False)] + [(r, True) for r in poly.interiors]:

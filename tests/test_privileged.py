@@ -192,3 +192,102 @@ def test_paper_config_trains_one_step(config, perception, tiny_world, tmp_path):
     parts = ["actors.il.latent."] + (["encoder.map_cnn.", "encoder.ego_mlp."] if perception == "privileged" else [])
     for part in parts:  # the perception's own parameters took the step
         assert any(k.startswith(part) for k in changed), (part, sorted(changed)[:5])
+
+
+# ----------------------------------------------------------------------------- coirl sim
+
+SIM_KEYS = ("agent_boxes", "agent_fut_boxes", "agent_fut_masks", "agent_cls", "agent_valid", "drivable_bev",
+            "ego_his_trajs", "ego_fut_cmd")
+
+
+def test_sim_privileged_batch_at_the_logged_pose_is_the_datamodules(tiny_world):
+    """A probe that replays the log (the ego on the logged poses, start offset 0, from the first
+    keyframe) sees at every tick the DataModule's privileged keys of that keyframe: the same agents
+    in the same order, boxes and next-keyframe boxes within 1e-4, masks, classes, padding, the
+    same drivable raster, history and command."""
+    import numpy as np
+
+    from coirl.datamodules import NuScenesDataModule
+    from coirl.datamodules.nuscenes import collate
+    from coirl.sim.loop import Inputs, run_scene
+    from coirl.sim.planners import Planner as SimPlanner
+    from coirl.sim.scenes import load_scene, open_world
+
+    w = open_world(tiny_world)
+    name = "scene-0004"  # val, with a pedestrian stepping out
+    seen = []
+
+    def probe(ctx):
+        seen.append((ctx["t"], ctx["batch"]))
+        return ctx["expert_plan"]
+
+    run_scene(load_scene(w, name), SimPlanner("probe", probe, replay=True, needs_privileged=True),
+              inputs=Inputs(None, None, str(tiny_world)))
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(48, 28), image_cache=False)
+    ds = dm.dataset("val")
+    a, meta = dm.cache.arrays, dm.cache.meta
+    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+    pos = {int(r): k for k, r in enumerate(ds.indices)}
+    assert [t // 5 for t, _ in seen] == list(range(2, 9))
+    agents = 0
+    for t, b in seen:
+        item = collate([ds[pos[int(rows[t // 5])]]])
+        for key in ("agent_fut_boxes", "agent_fut_masks"):  # the sim gives the next keyframe only
+            item[key] = item[key][:, :, :1]
+        for key in SIM_KEYS:
+            assert b[key].shape == item[key].shape and b[key].dtype == item[key].dtype, (key, t, b[key].shape)
+            if key in ("agent_boxes", "agent_fut_boxes", "ego_his_trajs"):
+                torch.testing.assert_close(b[key], item[key], rtol=0, atol=1e-4, msg=f"{key} at step {t}")
+            else:
+                assert torch.equal(b[key], item[key]), (key, t)
+        agents += int(b["agent_valid"].sum())
+        assert b["drivable_bev"].any() and not b["drivable_bev"].all()
+    assert agents > 0
+
+
+def test_sim_drives_a_privileged_checkpoint_in_closed_loop(tiny_world, tmp_path, capsys, monkeypatch):
+    """``coirl sim --planner model`` on a tiny untrained privileged checkpoint: every tick's plan is
+    the module's own ``plan_batch`` on a batch that carries the agents and the drivable area, and
+    the scene gets a finite PDMS."""
+    import json
+
+    import lightning
+    import numpy as np
+
+    import coirl.sim.cli as sim_cli
+    from coirl.cli import run
+    from tests.test_module import tiny_module
+
+    m = tiny_module(strategy="pure_il", il_mask="none", perception="privileged").eval()
+    data = {"dataroot": str(tiny_world), "version": "v1.0-synth", "image_size": [64, 36], "crop_top": 0,
+            "num_past_frames": 0, "normalize_mean": [0.485, 0.456, 0.406], "normalize_std": [0.229, 0.224, 0.225]}
+    ckpt = tmp_path / "privileged.ckpt"
+    torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams), "datamodule_hyper_parameters": data,
+                "pytorch-lightning_version": lightning.__version__}, ckpt)
+    seen = []
+    model_planner = sim_cli.model_planner
+
+    def recording(module):
+        p = model_planner(module)
+        assert p.needs_privileged and not p.needs_images
+
+        def fn(ctx):
+            out = p.fn(ctx)
+            seen.append((ctx["batch"], out))
+            return out
+
+        return sim_cli.Planner(p.name, fn, p.needs_images, p.replay, p.needs_privileged)
+
+    monkeypatch.setattr(sim_cli, "model_planner", recording)
+    out = tmp_path / "sim"
+    run(["sim", "--data.dataroot", str(tiny_world), "--num_threads", "1", "--ckpt_path", str(ckpt),
+         "--scenes", "scene-0004", "--out", str(out), "--no-gif"])
+    assert "privileged" in capsys.readouterr().out
+    rec = json.loads((out / "scene-0004.json").read_text())
+    assert len(seen) == len(rec["ticks"]) == 7
+    for batch, plan in seen:
+        assert "img" not in batch and batch["agent_valid"].any() and batch["drivable_bev"].any()
+        with torch.no_grad():
+            direct = m.planner.plan_batch(batch)["il"][0].double().numpy()
+        np.testing.assert_allclose(plan, direct, rtol=0, atol=1e-6)
+    assert math.isfinite(rec["metrics"]["pdms"]) and 0.0 <= rec["metrics"]["pdms"] <= 1.0

@@ -133,6 +133,10 @@ def build_planner(args, module, ckpt_data: dict, data: dict, world) -> tuple[Pla
     if args.planner == "model":
         if module is None:
             raise UserError("--planner model needs --ckpt_path (a checkpoint written by coirl fit)")
+        perception = getattr(module.planner, "perception", "cameras")
+        if perception != "cameras":  # no cameras: the agents and the map (privileged) or the ego alone (blind)
+            return (model_planner(module), Inputs(None, None, str(world.dataroot)),
+                    f"model ({module.hparams.deploy_actor} actor, {perception}, {Path(args.ckpt_path).name})", notes)
         notes += check_cameras(ckpt_data, world)
         spec = ViewSpec(tuple(int(v) for v in data["image_size"]), int(data["crop_top"]),
                         tuple(data["normalize_mean"]), tuple(data["normalize_std"]), int(data["num_past_frames"]))

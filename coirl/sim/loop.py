@@ -15,7 +15,9 @@ Per tick at step ``t`` (keyframe ``k``):
    log's), every rule's command kept for the flip counts;
 2. the history: the ego's own closed-loop lidar positions at keyframes ``k - 2``, ``k - 1``;
 3. for image planners: the six cameras rendered at the ego's pose with the agents of step ``t``,
-   the past frames those of the ego's previous ticks (:mod:`.render`, :mod:`.batch`);
+   the past frames those of the ego's previous ticks (:mod:`.render`, :mod:`.batch`); for
+   privileged planners: the agents of step ``t`` (and their next keyframe's boxes) and the
+   drivable area, in the lidar frame of the ego's pose (:func:`coirl.sim.batch.agent_keys`);
 4. the plan, then :func:`coirl.sim.tracker.track` (or the expert's log for ``expert``);
 5. reactive agents re-plan against the ego's constant-velocity prediction (:mod:`.agents`).
 """
@@ -37,7 +39,8 @@ from coirl.datamodules.synth.render_setup import SceneRenderer
 from coirl.datamodules.synth.rig import Calibration
 from coirl.datamodules.synth.traffic import DT
 from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_tracks, react
-from coirl.sim.batch import ViewSpec, history_and_command, lidar2img, normalised_views, planner_batch
+from coirl.sim.batch import (ViewSpec, agent_keys, drivable_bev, history_and_command, lidar2img, normalised_views,
+                             planner_batch)
 from coirl.sim.command import COMMAND_RULES, commands, offset_pose, path_arclength, route_target  # noqa: F401
 from coirl.sim.planners import Planner
 from coirl.sim.render import render_views, scene_renderer
@@ -100,10 +103,13 @@ def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) ->
 
 @dataclass
 class Inputs:
-    """What image planners need: the view settings and the world's calibration."""
+    """What image planners need: the view settings and the world's calibration; privileged
+    planners: the world's ``dataroot`` (its map) and ``maps``, the map layers' indexes (filled once)."""
 
-    spec: ViewSpec
-    calib: Calibration
+    spec: ViewSpec | None
+    calib: Calibration | None
+    dataroot: str | None = None
+    maps: dict = field(default_factory=dict)
 
 
 def _replay_expert(scene: SimScene, ego: np.ndarray, accel: np.ndarray, first: int, last: int) -> None:
@@ -125,13 +131,31 @@ def _history_and_commands(scene: SimScene, ego: np.ndarray, k: int, t: int) -> t
     return his, commands(scene, pose, expert_rear_state(scene, t), t)
 
 
+def _tick_batch(scene: SimScene, ego: np.ndarray, k: int, t: int, command: str, planner: Planner,
+                inputs: Inputs | None, tracks: AgentTracks) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+    """The batch of one at keyframe ``k`` (step ``t``) without images: ego_his_trajs ``[1, 2, 2]``,
+    ego_fut_cmd ``[1, 3]`` (rule ``command``), and for a privileged planner the agents of ``tracks``
+    and the drivable area at the ego's pose (:func:`agent_keys`, :func:`drivable_bev`); and every
+    rule's command."""
+    ego_his, cmds = _history_and_commands(scene, ego, k, t)
+    batch = {"ego_his_trajs": ego_his[None],
+             "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(cmds[command]), 3).float()[None]}
+    if planner.needs_privileged:
+        pose = tuple(float(v) for v in ego[t, :3])
+        batch.update(agent_keys(tracks, t, pose))
+        batch["drivable_bev"] = drivable_bev(scene.plan.location, pose, inputs.dataroot, inputs.maps)
+    return batch, cmds
+
+
 def _check_run_args(planner: Planner, agents_mode: str, inputs: Inputs | None, command: str) -> None:
     if agents_mode not in AGENT_MODES:
         raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
     if command not in COMMAND_RULES:
         raise UserError(f"--command {command!r} is not one of {', '.join(COMMAND_RULES)}")
-    if planner.needs_images and inputs is None:
+    if planner.needs_images and (inputs is None or inputs.spec is None or inputs.calib is None):
         raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
+    if planner.needs_privileged and (inputs is None or inputs.dataroot is None):
+        raise ValueError(f"planner {planner.name!r} needs the world's dataroot for its map (inputs.dataroot)")
 
 
 def _start(scene: SimScene, t0: int, start_offset: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -190,16 +214,14 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         t = k * STEPS_PER_KEYFRAME
         pose = ego[t]
         c0 = time.perf_counter()
-        ego_his, cmds = _history_and_commands(scene, ego, k, t)
+        batch, cmds = _tick_batch(scene, ego, k, t, command, planner, inputs, tracks)
         cmd = cmds[command]
         run.commands.append(cmds)
-        batch = {"ego_his_trajs": ego_his[None],
-                 "ego_fut_cmd": torch.nn.functional.one_hot(torch.tensor(cmd), 3).float()[None]}
         timing["batch"] += time.perf_counter() - c0
         if planner.needs_images:
             img = views_at(k)
             past_views = [views_at(max(k - p, 0)) for p in range(1, P + 1)]
-            batch = planner_batch(img, past_views, l2i, ego_his, cmd)
+            batch = {**batch, **planner_batch(img, past_views, l2i, batch["ego_his_trajs"][0], cmd)}
         elif keep_front:
             c1 = time.perf_counter()
             run.front.append(render_views(sr, tracks, t, tuple(pose[:3]), jpeg=False)["CAM_FRONT"])

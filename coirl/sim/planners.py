@@ -32,19 +32,33 @@ INPUT_KEYS = {"img": "img", "img_past": "img_past", "lidar2img": "lidar2img", "c
 @dataclass
 class Planner:
     """A planner: ``fn(ctx) -> [n, 2]`` float displacements; ``needs_images``: the loop renders
-    the cameras and puts the DataModule-style batch in ``ctx["batch"]``; ``replay``: the ego
-    follows the expert's log instead of a plan (``expert``)."""
+    the cameras and puts the DataModule-style batch in ``ctx["batch"]``; ``needs_privileged``: the
+    batch also carries the agents and the drivable area (:func:`coirl.sim.batch.agent_keys`,
+    :func:`coirl.sim.batch.drivable_bev`); ``replay``: the ego follows the expert's log instead of
+    a plan (``expert``)."""
 
     name: str
     fn: Callable[[dict], np.ndarray]
     needs_images: bool = False
     replay: bool = False
+    needs_privileged: bool = False
 
 
 def model_planner(module) -> Planner:
-    """The deployed actor of a :class:`coirl.module.CoIRLModule` (eval mode, no gradients)."""
+    """The deployed actor of a :class:`coirl.module.CoIRLModule` (eval mode, no gradients): on the
+    cameras through :class:`coirl.export.DeployedPlanner`; with ``model.perception`` privileged or
+    blind, ``Planner.plan_batch`` on the simulator's batch of those keys."""
     from coirl.export import DeployedPlanner
 
+    perception = getattr(module.planner, "perception", "cameras")
+    if perception != "cameras":
+        net = module.planner.eval()
+
+        def plan(ctx: dict) -> np.ndarray:
+            with torch.no_grad():
+                return net.plan_batch(ctx["batch"])[net.deploy][0].double().numpy()
+
+        return Planner("model", plan, needs_privileged=perception == "privileged")
     planner = DeployedPlanner(module.planner)
 
     def fn(ctx: dict) -> np.ndarray:
