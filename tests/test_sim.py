@@ -56,6 +56,16 @@ def tiny_ckpt(tiny_world, tmp_path_factory):
 # ----------------------------------------------------------------------------- expert
 
 
+
+def logged_items(dm, split: str, scene: str, seen: list) -> list:
+    """``(tick, sim batch, Dataset item)`` for each ``(tick, batch)`` the probe saw: the item of the
+    keyframe ``tick // 5`` of ``scene`` in ``split``."""
+    ds = dm.dataset(split)
+    a, meta = dm.cache.arrays, dm.cache.meta
+    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(scene))
+    pos = {int(r): k for k, r in enumerate(ds.indices)}
+    return [(t, b, ds[pos[int(rows[t // 5])]]) for t, b in seen]
+
 def test_expert_replay_is_perfect_and_tracked_expert_stays_within_0_3_m(sim_world):
     """The simulator's own check: the expert's log scores no collision, full compliance, no TTC
     violation and progress exactly 1 on all 8 scenes; through the tracker it stays within 0.3 m
@@ -118,13 +128,8 @@ def test_simulator_batch_at_the_logged_pose_is_the_datamodules(sim_world, tiny_w
     run_scene(scenes[name], Planner("probe", probe, needs_images=True, replay=True), inputs=Inputs(spec, w.calib))
     dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(48, 28), crop_top=4, num_past_frames=1,
                             image_cache=False)
-    ds = dm.dataset("val")
-    a, meta = dm.cache.arrays, dm.cache.meta
-    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
-    pos = {int(r): k for k, r in enumerate(ds.indices)}
     assert [t // 5 for t, _ in seen] == list(range(2, 9))
-    for t, b in seen:
-        item = ds[pos[int(rows[t // 5])]]
+    for t, b, item in logged_items(dm, "val", name, seen):
         for key in ("img", "img_past", "ego_his_trajs", "ego_fut_cmd"):
             assert b[key].shape[1:] == item[key].shape and b[key].dtype == item[key].dtype, key
             assert torch.equal(b[key][0], item[key]), (key, t)
@@ -521,14 +526,8 @@ def test_two_past_frame_batch_at_the_logged_pose_is_the_datamodules(sim_world, t
     run_scene(scenes[name], Planner("probe", probe, needs_images=True, replay=True), inputs=Inputs(spec, w.calib),
               first_keyframe=0)
     dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), num_past_frames=2, image_cache=False)
-    split = scenes[name].split
-    ds = dm.dataset(split)
-    a, meta = dm.cache.arrays, dm.cache.meta
-    rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
-    pos = {int(r): k for k, r in enumerate(ds.indices)}
     assert [t // 5 for t, _ in seen] == list(range(0, 9))
-    for t, b in seen:
-        item = ds[pos[int(rows[t // 5])]]
+    for t, b, item in logged_items(dm, scenes[name].split, name, seen):
         assert b["img_past"].shape[1:3] == (2, 6)
         for key in ("img", "img_past", "ego_his_trajs", "ego_fut_cmd"):
             assert b[key].shape[1:] == item[key].shape and b[key].dtype == item[key].dtype, key
