@@ -67,7 +67,8 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
     }
     if plan.get("test_world"):
         t1 = time.time()
-        result["test_world"] = test_on_world(plan, run, result, run_dir, extra)
+        if plan["test_world"].get("open_loop", True):
+            result["test_world"] = test_on_world(plan, run, result, run_dir, extra)
         result["sim"] = sim_on_world(plan, result["ckpt"], run_dir / "sim")
         result["eval_seconds"] = round(time.time() - t1, 1)
     return result
@@ -111,17 +112,34 @@ def _test_checkpoint(plan: dict, run: dict, ckpt: str, out_json: Path, data_args
     lightning_main(expand_configs(args))
 
 
-def sim_on_world(plan: dict, ckpt: str | None, out: Path, planner: str = "model") -> dict:
-    """``coirl sim`` on the plan's test world (``sim.scenes``, default its validation scenes):
-    the summary (PDMS, NC, DAC, EP, TTC, comfort, collisions, at-fault collisions)."""
+SCENE_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "comfort", "failures", "first_failure")
+DEFAULT_SIM_BASELINES = ("cv", "expert")
+
+
+def sim_on_world(plan: dict, ckpt: str | None, out: Path, planner: str = "model", args: list[str] = ()) -> dict:
+    """``coirl sim`` on the plan's test world (``sim.scenes``, default its validation scenes),
+    with ``args`` (a diagnostic's options) after the plan's: the summary (PDMS, NC, DAC, EP,
+    TTC, comfort, collisions, at-fault collisions) and ``per_scene`` (:data:`SCENE_KEYS` of
+    every scene: what the benchmark's intervals and taxonomy read)."""
     from coirl.sim.cli import sim_main
 
     tw, sim = plan["test_world"], plan.get("sim") or {}
-    args = ["--data.dataroot", tw["dataroot"], "--scenes", str(sim.get("scenes", "val")), "--agents",
-            sim.get("agents", "log"), "--planner", planner, "--out", str(out), "--no-gif"]
+    argv = ["--data.dataroot", tw["dataroot"], "--scenes", str(sim.get("scenes", "val")), "--agents",
+            sim.get("agents", "log"), "--planner", planner, "--out", str(out), "--no-gif", *args]
     if ckpt:
-        args += ["--ckpt_path", ckpt]
-    return sim_main(args)
+        argv += ["--ckpt_path", ckpt]
+    summary = sim_main(argv)
+    per_scene = json.loads((out / "summary.json").read_text())["per_scene"]
+    return {**summary, "per_scene": {name: {k: m[k] for k in SCENE_KEYS} for name, m in per_scene.items()}}
+
+
+def sim_baselines(plan: dict, out_dir: Path, before: dict) -> dict:
+    """The closed-loop baselines on the test world (``sim.baselines``, default cv and the
+    replayed expert), once per plan: those already in ``before`` (an earlier results.json's
+    ``test_world_baselines``) are kept."""
+    names = (plan.get("sim") or {}).get("baselines", list(DEFAULT_SIM_BASELINES))
+    return {name: before.get(name) or sim_on_world(plan, None, out_dir / "runs" / f"sim-{name}", name)
+            for name in names}
 
 
 VAL_CURVE_TAGS = {"il": "val/il/L2_avg", "rl": "val/rl/L2_avg"}
@@ -269,8 +287,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     baselines = {}
     if plan.get("test_world"):  # the closed-loop baselines on the test world, once per plan
         before = json.loads((out_dir / "results.json").read_text()) if (out_dir / "results.json").is_file() else {}
-        baselines = before.get("test_world_baselines") or {
-            name: sim_on_world(plan, None, out_dir / "runs" / f"sim-{name}", name) for name in ("cv", "expert")}
+        baselines = sim_baselines(plan, out_dir, {} if fresh else before.get("test_world_baselines") or {})
     doc = {
         "plan": plan, "plan_file": plan_path, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "command": "coirl experiments " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiments"] else
