@@ -17,6 +17,7 @@ render      the world's renderer at a closed-loop ego pose (JPEG as on disk)
 batch       views, lidar2img, ego history and command exactly as the DataModule
 command     the closed-loop command: route frame, ego frame or the log's; flip counts
 tracker     kinematic bicycle model and its plan tracker (named limits)
+decouple    diagnostics: the plan's path at the log's speed, or its speed on the log's path
 planners    model (DeployedPlanner), expert, constant velocity, mean per command
 agents      log replay and reactive agents (the world's car-following model)
 metrics     collisions, drivable area, progress, TTC, comfort, PDM-style score

@@ -3,7 +3,8 @@
     coirl sim --ckpt_path runs/demo/version_0/checkpoints/last.ckpt \\
         [--scenes val|all|scene-0004,scene-0010] [--agents log|reactive] [--out DIR] \\
         [--planner model|expert|expert_tracked|cv|mean] [--data.dataroot DIR] [--no-gif] \\
-        [--command route_frame|ego_frame|log] [--start_offset LAT_M,YAW_DEG] [--n_boot 2000]
+        [--command route_frame|ego_frame|log] [--start_offset LAT_M,YAW_DEG] [--n_boot 2000] \\
+        [--decouple none|speed_from_log|lateral_from_log]
 
 The views are built with the data settings the checkpoint recorded (``image_size``,
 ``crop_top``, ``num_past_frames``, ``normalize_mean/std``): what the planner trained on. The
@@ -12,7 +13,8 @@ its cameras are checked against the training world's). Without a checkpoint (the
 ``--data.dataroot`` names the world. Writes ``<out>/<scene>.json`` per scene,
 ``<out>/summary.json`` and ``<out>/<scene>.gif``; prints the table, the benchmark (means with
 bootstrap intervals, failure taxonomy: :mod:`coirl.sim.benchmark`), how many commands each rule
-flips against the log's (:mod:`coirl.sim.command`) and the cost per tick.
+flips against the log's (:mod:`coirl.sim.command`) and the cost per tick. ``--decouple`` (a
+diagnostic) takes the plan's speed or its steering from the log (:mod:`coirl.sim.decouple`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from coirl.atomic import atomic_write_json, jsonable
 from coirl.config import UserError
 from coirl.sim.benchmark import N_BOOT, annotate_failures, benchmark, format_benchmark
 from coirl.sim.command import COMMAND_RULES, command_flips
+from coirl.sim.decouple import DECOUPLE_MODES
 from coirl.sim.loop import AGENT_MODES, FIRST_KEYFRAME, Inputs, SceneRun, run_scene
 from coirl.sim.metrics import COMFORT, summarise, scene_metrics
 from coirl.sim.planners import PLANNERS, Planner, cv_planner, expert_planner, mean_planner, model_planner
@@ -66,6 +69,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--start_offset", default=None, type=_start_offset, metavar="LAT_M,YAW_DEG",
                     help="start every scene off the logged pose: metres to the left, degrees counter-clockwise")
     ap.add_argument("--n_boot", type=int, default=N_BOOT, help="bootstrap resamples of the benchmark's intervals")
+    ap.add_argument("--decouple", default="none", choices=DECOUPLE_MODES,
+                    help="diagnostic: the plan's path at the log's speed (speed_from_log), or the plan's speed on "
+                         "the log's path (lateral_from_log); none: the plan as given (default)")
     ap.add_argument("--first_keyframe", type=int, default=FIRST_KEYFRAME, help=argparse.SUPPRESS)
     return ap.parse_args(argv)
 
@@ -179,13 +185,15 @@ def format_sim_table(per_scene: dict[str, dict], summary: dict, title: str) -> s
 
 
 def scene_record(run: SceneRun, metrics: dict) -> dict:
-    """The per-scene JSON: metrics, every tick's command and plan, the ego's 10 Hz states."""
+    """The per-scene JSON: metrics, every tick's command and plan (the one the tracker followed,
+    after ``--decouple``), the ego's 10 Hz states."""
     sl = slice(run.t0, run.t_end + 1)
     return jsonable({
         "scene": run.scene.name, "split": run.scene.split, "planner": run.planner, "agents": run.agents_mode,
         "location": run.scene.plan.location, "route": run.scene.plan.route, "events": run.scene.events,
         "metrics": metrics,
-        "command": run.command, "start_offset": {"lateral_m": run.start_offset[0], "yaw_rad": run.start_offset[1]},
+        "command": run.command, "decouple": run.decouple,
+        "start_offset": {"lateral_m": run.start_offset[0], "yaw_rad": run.start_offset[1]},
         "ticks": [{"step": t, "time_s": t / 10, "cmd": cmd, "commands": c, "plan_global_lidar": pts}
                   for (t, cmd, pts), c in zip(run.plans, run.commands)],
         "ego": {"steps": list(range(run.t0, run.t_end + 1)), "fields": ["x", "y", "yaw", "v", "steer", "accel"],
@@ -236,6 +244,16 @@ def format_flips(flips: dict) -> str:
                         for r in ("log", "route_frame", "ego_frame")) + ")")
 
 
+def run_title(args, desc: str, names: list[str], world, ticks: int, start_offset: tuple[float, float]) -> str:
+    """The table's title: planner, agents, command (and decoupling, start offset when set), scenes."""
+    return (f"closed loop: planner {desc}, agents {args.agents}, command {args.command}"
+            + (f", decouple {args.decouple}" if args.decouple != "none" else "")
+            + f", {len(names)} scene(s) of {world.dataroot} from keyframe {args.first_keyframe} "
+            f"({ticks} ticks of 0.5 s)"
+            + (f", start offset {start_offset[0]:g} m, {np.degrees(start_offset[1]):g} deg"
+               if any(start_offset) else ""))
+
+
 def sim_main(argv: list[str]) -> dict:
     """Run ``coirl sim``; returns the summary dict."""
     args = parse_args(argv)
@@ -254,7 +272,8 @@ def sim_main(argv: list[str]) -> dict:
     planner, inputs, desc, notes = build_planner(args, module, ckpt_data, data, world)
     for n in notes:
         print(f"coirl sim: note: {n}", file=sys.stderr)
-    out = Path(args.out or f"runs/sim/{planner.name}-{args.agents}")
+    out = Path(args.out or f"runs/sim/{planner.name}-{args.agents}"
+               + ("" if args.decouple == "none" else f"-{args.decouple}"))
     out.mkdir(parents=True, exist_ok=True)
     per_scene: dict[str, dict] = {}
     timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0, "setup": 0.0,
@@ -269,7 +288,8 @@ def sim_main(argv: list[str]) -> dict:
         sr = renderer_for(scene, planner.needs_images, args.gif)
         timing["setup"] += time.perf_counter() - c0
         run = run_scene(scene, planner, args.agents, inputs, keep_front=args.gif, renderer=sr,
-                        first_keyframe=args.first_keyframe, command=args.command, start_offset=start_offset)
+                        first_keyframe=args.first_keyframe, command=args.command, start_offset=start_offset,
+                        decouple=args.decouple)
         c1 = time.perf_counter()
         m = scene_metrics(run)
         annotate_failures({name: m})
@@ -291,10 +311,7 @@ def sim_main(argv: list[str]) -> dict:
               f"progress {m['ep']:.2f} ({time.perf_counter() - c0:.1f} s)", file=sys.stderr, flush=True)
     total = time.perf_counter() - t_start
     summary = summarise(per_scene)
-    title = (f"closed loop: planner {desc}, agents {args.agents}, command {args.command}, {len(names)} scene(s) of "
-             f"{world.dataroot} from keyframe {args.first_keyframe} ({ticks} ticks of 0.5 s)"
-             + (f", start offset {start_offset[0]:g} m, {np.degrees(start_offset[1]):g} deg" if any(start_offset) else ""))
-    print(format_sim_table(per_scene, summary, title))
+    print(format_sim_table(per_scene, summary, run_title(args, desc, names, world, ticks, start_offset)))
     bench = benchmark([per_scene], args.n_boot)
     flips = command_flips(tick_commands)
     print(format_benchmark(bench))
@@ -304,7 +321,7 @@ def sim_main(argv: list[str]) -> dict:
           + f"; per scene: setup {timing['setup'] / len(names):.2f} s, metrics {timing['metrics'] / len(names):.2f} s, "
           f"gif {timing['gif'] / len(names):.2f} s; total {total:.1f} s")
     doc = {"planner": planner.name, "description": desc, "agents": args.agents, "dataroot": str(world.dataroot),
-           "scenes": names, "first_keyframe": args.first_keyframe, "command": args.command,
+           "scenes": names, "first_keyframe": args.first_keyframe, "command": args.command, "decouple": args.decouple,
            "start_offset": {"lateral_m": start_offset[0], "yaw_rad": start_offset[1]}, "summary": summary,
            "benchmark": bench, "command_flips": flips,
            "per_scene": {k: {kk: vv for kk, vv in v.items() if kk != "collision_events"} for k, v in per_scene.items()},

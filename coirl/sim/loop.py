@@ -18,7 +18,9 @@ Per tick at step ``t`` (keyframe ``k``):
    the past frames those of the ego's previous ticks (:mod:`.render`, :mod:`.batch`); for
    privileged planners: the agents of step ``t`` (and their next keyframe's boxes) and the
    drivable area, in the lidar frame of the ego's pose (:func:`coirl.sim.batch.agent_keys`);
-4. the plan, then :func:`coirl.sim.tracker.track` (or the expert's log for ``expert``);
+4. the plan, with its speed or its steering taken from the log under ``decouple``
+   (:mod:`.decouple`, a diagnostic; ``none`` by default), then :func:`coirl.sim.tracker.track`
+   (or the expert's log for ``expert``);
 5. reactive agents re-plan against the ego's constant-velocity prediction (:mod:`.agents`).
 """
 
@@ -42,6 +44,7 @@ from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_t
 from coirl.sim.batch import (ViewSpec, agent_keys, drivable_bev, history_and_command, lidar2img, normalised_views,
                              planner_batch)
 from coirl.sim.command import COMMAND_RULES, commands, offset_pose, path_arclength, route_target  # noqa: F401
+from coirl.sim.decouple import DECOUPLE_MODES, decouple as decoupled_plan, log_progress
 from coirl.sim.planners import Planner
 from coirl.sim.render import render_views, scene_renderer
 from coirl.sim.scenes import SimScene
@@ -57,9 +60,10 @@ class SceneRun:
 
     ego ``[N, 5]`` rear-axle state ``x, y, yaw, v, steer`` (the logged expert before ``t0``);
     accel ``[N]`` applied in the step ending there; plans: per tick ``(t, cmd, [n + 1, 2]``
-    global lidar positions ``)``; commands: per tick every rule's command
-    (:func:`coirl.sim.command.commands`), ``command`` the rule that drove; timing: seconds summed
-    over the ticks per stage.
+    global lidar positions ``)`` of the plan the tracker followed (after ``decouple``); commands:
+    per tick every rule's command (:func:`coirl.sim.command.commands`), ``command`` the rule that
+    drove; ``decouple``: the mode of :data:`coirl.sim.decouple.DECOUPLE_MODES`; timing: seconds
+    summed over the ticks per stage.
     """
 
     scene: SimScene
@@ -77,6 +81,7 @@ class SceneRun:
     command: str = "route_frame"
     commands: list[dict[str, int]] = field(default_factory=list)
     start_offset: tuple[float, float] = (0.0, 0.0)
+    decouple: str = "none"
 
 
 def expert_rear_state(scene: SimScene, t: int) -> np.ndarray:
@@ -91,11 +96,7 @@ def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) ->
     """The expert's logged lidar positions at ``t + 5k`` (k = 1..n) as per-step displacements
     ``[n, 2]`` from the lidar at ``pose``; past the log's end the expert goes on along its route
     at its last speed."""
-    e = scene.expert
-    steps = t + STEPS_PER_KEYFRAME * np.arange(1, n + 1)
-    last = e.n - 1
-    s = np.where(steps <= last, e.s[np.minimum(steps, last)], e.s[last] + e.v[last] * (steps - last) * DT)
-    cx, cy, yaw = scene.route.pose(s)
+    cx, cy, yaw = scene.route.pose(log_progress(scene, t, n))
     pts = np.stack([lidar_xy(*rear_from_centre(a, b, c), c) for a, b, c in zip(cx, cy, yaw)])
     loc = np.concatenate([np.zeros((1, 2)), global_to_lidar(pts, tuple(pose[:3]))])
     return np.diff(loc, axis=0)
@@ -147,11 +148,13 @@ def _tick_batch(scene: SimScene, ego: np.ndarray, k: int, t: int, command: str, 
     return batch, cmds
 
 
-def _check_run_args(planner: Planner, agents_mode: str, inputs: Inputs | None, command: str) -> None:
+def _check_run_args(planner: Planner, agents_mode: str, inputs: Inputs | None, command: str, decouple: str) -> None:
     if agents_mode not in AGENT_MODES:
         raise UserError(f"--agents {agents_mode!r} is not one of {', '.join(AGENT_MODES)}")
     if command not in COMMAND_RULES:
         raise UserError(f"--command {command!r} is not one of {', '.join(COMMAND_RULES)}")
+    if decouple not in DECOUPLE_MODES:
+        raise UserError(f"--decouple {decouple!r} is not one of {', '.join(DECOUPLE_MODES)}")
     if planner.needs_images and (inputs is None or inputs.spec is None or inputs.calib is None):
         raise ValueError(f"planner {planner.name!r} needs the view settings and calibration (inputs)")
     if planner.needs_privileged and (inputs is None or inputs.dataroot is None):
@@ -171,15 +174,16 @@ def _start(scene: SimScene, t0: int, start_offset: tuple[float, float]) -> tuple
 def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", inputs: Inputs | None = None,
               limits: Limits = Limits(), gains: Gains = Gains(), first_keyframe: int = FIRST_KEYFRAME,
               keep_front: bool = False, renderer: SceneRenderer | None = None, command: str = "route_frame",
-              start_offset: tuple[float, float] = (0.0, 0.0)) -> SceneRun:
+              start_offset: tuple[float, float] = (0.0, 0.0), decouple: str = "none") -> SceneRun:
     """Drive ``planner`` through ``scene`` in closed loop (module docstring). ``inputs``: needed
     when ``planner.needs_images``; ``keep_front``: keep the front camera of every tick (for the GIF;
     rendered for it alone when the planner needs no images); ``renderer``: a prebuilt
     :func:`scene_renderer` (else built here when needed); ``command``: the rule of the planner's
     command (:data:`coirl.sim.command.COMMAND_RULES`); ``start_offset``: ``(lateral m, heading rad)``
     of the start off the logged pose (left / counter-clockwise positive; the history keyframes stay
-    logged)."""
-    _check_run_args(planner, agents_mode, inputs, command)
+    logged); ``decouple``: the plan's speed or steering from the log (:mod:`coirl.sim.decouple`;
+    ``none``: the plan as given)."""
+    _check_run_args(planner, agents_mode, inputs, command, decouple)
     K, N = scene.keyframes, scene.n_steps
     k0 = min(max(int(first_keyframe), 0), K - 2)
     t0, t_end = k0 * STEPS_PER_KEYFRAME, (K - 1) * STEPS_PER_KEYFRAME
@@ -189,7 +193,7 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
     log = log_tracks(scene.agents, cats, N) if agents_mode == "reactive" else tracks
     timing = {"render": 0.0, "batch": 0.0, "planner": 0.0, "tracker": 0.0, "agents": 0.0}
     run = SceneRun(scene, planner.name, agents_mode, t0, t_end, ego, accel, tracks, timing=timing, command=command,
-                   start_offset=(float(start_offset[0]), float(start_offset[1])))
+                   start_offset=(float(start_offset[0]), float(start_offset[1])), decouple=decouple)
     sr = renderer if renderer is not None or not (planner.needs_images or keep_front) else \
         scene_renderer(scene, channels=CAMERAS if planner.needs_images else ("CAM_FRONT",))
     l2i = lidar2img(inputs.calib, inputs.spec) if planner.needs_images else None
@@ -229,6 +233,7 @@ def run_scene(scene: SimScene, planner: Planner, agents_mode: str = "log", input
         c1 = time.perf_counter()
         plan = np.asarray(planner.fn({"batch": batch, "expert_plan": expert_plan(scene, pose, t), "scene": scene,
                                       "t": t}), float)
+        plan = decoupled_plan(decouple, plan, scene, pose, t)
         c2 = time.perf_counter()
         pts = plan_to_global(plan, tuple(pose[:3]))
         run.plans.append((t, cmd, pts))
