@@ -128,7 +128,9 @@ def _took_effect(cli, config: str, extra: list[str]) -> None:
         else:
             continue
         checked += 1
-    assert checked > 0 or config.startswith("configs/ablations/longtail")
+    # a budget overlay sets only trainer keys, which the tiny overlay's one step overrides
+    budget_only = all(k[0] == "trainer" for k in _leaves(_own(config)))
+    assert checked > 0 or config.startswith("configs/ablations/longtail") or budget_only
 
 
 def _as(value, like):
