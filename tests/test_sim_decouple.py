@@ -167,3 +167,26 @@ def test_decouple_option_is_recorded_and_bogus_is_one_clear_error(tiny_world, tm
     assert "--decouple" in msg and "speed_from_log" in msg
     with pytest.raises(UserError, match="--decouple 'bogus'"):
         run_scene(None, cv_planner(), decouple="bogus")
+
+
+def test_recovery_after_an_offset_start_is_measured_from_the_route(sim_world):
+    """``scene_metrics``'s ``route_offsets_m`` / ``steered_back`` (the start-offset diagnostic): a
+    start 0.75 m left and 4 degrees counter-clockwise puts the box centre 0.75 + 1.444 sin 4 deg
+    = 0.851 m left of the route (the route is the expert's box centre path, so the logged start is
+    on it); the tracked expert steers back (3 s in, at most half the offset); constant velocity
+    held straight does not on a scene where it drifts; a logged start has no verdict (None)."""
+    from coirl.sim.metrics import RECOVERY_TIMES_S
+
+    _, scenes = sim_world
+    scene = next(iter(scenes.values()))
+    off = run_scene(scene, expert_planner(tracked=True), start_offset=(0.75, math.radians(4.0)))
+    m = scene_metrics(off)
+    assert len(m["route_offsets_m"]) == len(RECOVERY_TIMES_S)
+    assert m["route_offsets_m"][0] == pytest.approx(0.75 + 1.444 * math.sin(math.radians(4.0)), abs=0.01)
+    assert abs(m["route_offsets_m"][-1]) <= 0.5 * abs(m["route_offsets_m"][0]) and m["steered_back"] is True
+    right = scene_metrics(run_scene(scene, expert_planner(tracked=True), start_offset=(-0.75, math.radians(-4.0))))
+    assert right["route_offsets_m"][0] == pytest.approx(-m["route_offsets_m"][0], abs=0.02)  # right is negative
+    logged = scene_metrics(run_scene(scene, expert_planner(tracked=True)))
+    assert abs(logged["route_offsets_m"][0]) < 1e-6 and logged["steered_back"] is None
+    held = [scene_metrics(run_scene(s, cv_planner(), start_offset=(0.75, math.radians(4.0)))) for s in scenes.values()]
+    assert any(h["steered_back"] is False for h in held)  # running on straight, 4 degrees off, it drifts away

@@ -140,6 +140,30 @@ def offroad_event(run: SceneRun, inside: np.ndarray) -> dict | None:
             "route_offset_m": float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y)), "route_abs_kappa": kappa}
 
 
+RECOVERY_TIMES_S = (0.0, 1.0, 2.0, 3.0)
+
+
+def route_offset(run: SceneRun, t: int) -> float:
+    """The ego box centre's signed distance from the route at step ``t`` (m, left positive):
+    its offset from the route's point at the centre's projection, across the route's heading."""
+    cx, cy = centre_from_rear(*run.ego[t, :3])
+    r = run.scene.route
+    s = float(path_arclength(r.xy, r.s, np.array([[cx, cy]]))[0])
+    x, y, yaw = (float(v) for v in r.pose(s))
+    return float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y))
+
+
+def recovery(run: SceneRun) -> dict:
+    """Whether the planner steers back to the route from where it starts (a start offset's
+    diagnostic): ``route_offsets_m``, the ego's :func:`route_offset` at :data:`RECOVERY_TIMES_S`
+    after the start (clamped to the scene's end), and ``steered_back``: the offset 3 s in is at
+    most half the start's (None when the start is within 0.1 m of the route)."""
+    steps = [min(run.t0 + int(round(ts / DT)), run.t_end) for ts in RECOVERY_TIMES_S]
+    offs = [route_offset(run, t) for t in steps]
+    back = None if abs(offs[0]) < 0.1 else bool(abs(offs[-1]) <= 0.5 * abs(offs[0]))
+    return {"route_offsets_m": offs, "steered_back": back}
+
+
 def progress(run: SceneRun) -> tuple[float, float, float]:
     """(ep, ego progress m, expert progress m) along the route between ``t0`` and ``t_end``."""
     cx, cy, *_ = _ego_boxes(run, slice(run.t0, run.t_end + 1))
@@ -206,7 +230,7 @@ def scene_metrics(run: SceneRun) -> dict:
     m.update({"collisions": len(cols), "at_fault_collisions": sum(c_["at_fault"] for c_ in cols),
               "drivable_fraction": inside, "progress_m": ego_m, "expert_progress_m": exp_m,
               "ttc_violation_steps": int(ttc.sum()), "comfort_extremes": ext, "collision_events": cols,
-              "offroad": offroad_event(run, inside_steps)})
+              "offroad": offroad_event(run, inside_steps), **recovery(run)})
     return m
 
 
