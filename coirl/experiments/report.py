@@ -21,6 +21,8 @@ from __future__ import annotations
 from coirl.config import UserError
 from coirl.experiments.aggregate import ACTOR_LABEL, agg, seed_values
 from coirl.experiments.choices import section as choices_section
+from coirl.experiments.ladder_report import (diagnostics_section, ladder_comparisons, ladder_final_section, ladder_section,
+                                             ladder_verdicts)
 from coirl.experiments.rl_report import (closed_loop_section, control_comparisons, controls, exchanges_section,
                                          goal, goal_comparisons, instruments_section, mechanism_comparisons,
                                          mechanisms, open_loop_section)
@@ -200,7 +202,8 @@ SECTIONS = {
     "claims": (claims, claim_comparisons), "ablations": (ablations, ablation_comparisons), "notes": (notes, None),
     "planners": (planners, None), "convergence": (convergence, None), "competition": (competition, None),
     "baselines": (baselines, baseline_comparisons), "longtail": (longtail, None), "training": (training, None),
-    "plots": (plots, None),
+    "plots": (plots, None), "ladder": (ladder_section, None), "ladder_verdicts": (ladder_verdicts, ladder_comparisons),
+    "diagnostics": (diagnostics_section, None), "ladder_final": (ladder_final_section, None),
 }
 DEFAULT_SECTIONS = ("caveats", "verdicts", "choices", "claims", "ablations", "notes", "planners", "convergence",
                     "competition", "baselines", "longtail", "training", "plots")

@@ -66,6 +66,7 @@ def _fit_and_test(plan: dict, run: dict, seed: int, out: Path, extra: list[str])
         "commit": commit,
     }
     if plan.get("test_world"):
+        ensure_world(plan, plan["test_world"])
         t1 = time.time()
         if plan["test_world"].get("open_loop", True):
             result["test_world"] = test_on_world(plan, run, result, run_dir, extra)
@@ -112,8 +113,19 @@ def _test_checkpoint(plan: dict, run: dict, ckpt: str, out_json: Path, data_args
     lightning_main(expand_configs(args))
 
 
-SCENE_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "comfort", "failures", "first_failure")
+SCENE_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "comfort", "failures", "first_failure", "route_offsets_m", "steered_back")
 DEFAULT_SIM_BASELINES = ("cv", "expert")
+
+
+def ensure_world(plan: dict, world: dict) -> bool:
+    """Synthesise a test world (``world``: its ``dataroot`` and ``seed``, the plan's preset) when
+    it is missing; True when it existed already."""
+    from coirl.datamodules.synth.generate import synthesize
+
+    if (Path(world["dataroot"]) / "synth_meta.json").is_file():
+        return True
+    synthesize(world["dataroot"], preset=plan.get("preset", "bench"), seed=int(world.get("seed", 1)))
+    return False
 
 
 def sim_on_world(plan: dict, ckpt: str | None, out: Path, planner: str = "model", args: list[str] = ()) -> dict:
@@ -130,7 +142,7 @@ def sim_on_world(plan: dict, ckpt: str | None, out: Path, planner: str = "model"
         argv += ["--ckpt_path", ckpt]
     summary = sim_main(argv)
     per_scene = json.loads((out / "summary.json").read_text())["per_scene"]
-    return {**summary, "per_scene": {name: {k: m[k] for k in SCENE_KEYS} for name, m in per_scene.items()}}
+    return {**summary, "per_scene": {name: {k: m.get(k) for k in SCENE_KEYS} for name, m in per_scene.items()}}
 
 
 def sim_baselines(plan: dict, out_dir: Path, before: dict) -> dict:
@@ -210,18 +222,53 @@ def _test_on_subset(plan: dict, res: dict, tokens: str, out: Path, tag: str) -> 
     return json.loads(test_json.read_text())["summary"]
 
 
-def _finished(out_dir: Path) -> list[dict]:
-    """The (run, seed) results already in ``<out>/results.json`` and the shards' files
-    (``results.shard<I>.json``, complete or partial)."""
+def _finished(out_dir: Path, key: str = "results") -> list[dict]:
+    """The (run, seed) results (``key`` "diagnostics": the diagnostic runs) already in
+    ``<out>/results.json`` and the shards' files (``results.shard<I>.json``, complete or partial)."""
     found: list[dict] = []
     for path in [out_dir / "results.json", *sorted(out_dir.glob("results.shard*.json"))]:
         if not path.is_file():
             continue
         try:
-            found += list(json.loads(path.read_text()).get("results", []))
+            found += list(json.loads(path.read_text()).get(key) or [])
         except (json.JSONDecodeError, AttributeError) as err:
             raise UserError(f"{path}: not a results file of coirl experiments ({err}); move it away or pass --fresh")
     return found
+
+
+def run_diagnostics(plan: dict, out_dir: Path, extra: list[str], fresh: bool, shard: tuple[int, int] | None,
+                    save) -> list[dict]:
+    """The plan's diagnostic runs (``ladder.diagnostics``: :func:`coirl.experiments.ladder_report.diagnostic_jobs`):
+    ``coirl sim`` of a finished row's checkpoint with the variant's options. Kept when a run with the
+    same spec (the row's run spec, the seed, the variant) is already there; with ``shard`` (I, N)
+    only the jobs ``j % N == I`` whose row has finished (in any shard's file). ``save(diags)`` is
+    called after each run."""
+    from coirl.experiments.ladder_report import diagnostic_jobs
+
+    jobs = diagnostic_jobs(plan)
+    if not jobs:
+        return []
+    done = {json.dumps(d["spec"], sort_keys=True): d for d in ([] if fresh else _finished(out_dir, "diagnostics"))}
+    rows = {(r["name"], r["seed"]): r for r in _finished(out_dir)}
+    runs = {r["name"]: r for r in plan["runs"]}
+    diags: list[dict] = []
+    for j, (name, seed, variant) in enumerate(jobs):
+        spec = {"row": run_spec(plan, runs[name], seed, extra), "variant": variant}
+        key = json.dumps(spec, sort_keys=True)
+        res = rows.get((name, seed))
+        if key in done:
+            diags.append(done[key])
+            continue
+        if (shard and j % shard[1] != shard[0]) or res is None or json.dumps(res.get("spec"), sort_keys=True) != \
+                json.dumps(spec["row"], sort_keys=True):
+            continue  # another shard's job, or its row has not finished (with this spec)
+        out = out_dir / "runs" / f"{_slug(name)}-seed{seed}" / f"sim-{_slug(variant['name'])}"
+        t0 = time.time()
+        sim = sim_on_world(plan, res["ckpt"], out, "model", [str(a) for a in variant.get("args") or []])
+        diags.append({"row": name, "seed": seed, "variant": variant, "spec": spec, "sim": sim,
+                      "seconds": round(time.time() - t0, 1), "commit": code_commit()})
+        save(diags)
+    return diags
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -270,8 +317,14 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
         results.append(res)
         partial = {"plan": plan, "plan_file": plan_path, "complete": False, "results": results}
         atomic_write_text(str(target), json.dumps(partial, indent=1))
+
+    def save_diagnostics(diags: list[dict]) -> None:
+        partial = {"plan": plan, "plan_file": plan_path, "complete": False, "results": results, "diagnostics": diags}
+        atomic_write_text(str(target), json.dumps(partial, indent=1))
+
+    diagnostics = run_diagnostics(plan, out_dir, extra, fresh, shard, save_diagnostics)
     if shard:
-        return {"plan": plan, "results": results, "complete": False}
+        return {"plan": plan, "results": results, "complete": False, "diagnostics": diagnostics}
     longtail_rows: list[dict] = []
     lt = plan.get("longtail")
     if lt:
@@ -294,11 +347,48 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
         f"coirl experiments --plan {plan_path} --out {out}", "seconds": round(time.time() - t0, 1),
         "run_seconds": round(sum(r.get("seconds", 0.0) for r in results), 1), "complete": True,
         "results": results, "longtail": longtail_rows, "machine": machine(), "commit": code_commit(),
-        "test_world_baselines": baselines,
+        "test_world_baselines": baselines, "diagnostics": diagnostics,
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)
     atomic_write_text(str(out_dir / "results.md"), render_markdown(doc, plots))
+    return doc
+
+
+def run_final(plan_path: str, out: str) -> dict[str, Any]:
+    """``--final``: the plan's every finished checkpoint and its sim baselines once on the final
+    world (``final_world``), generated now if missing, after every run and choice of the plan.
+
+    Refused while any (run, seed) of the plan has not finished (a final world read before the
+    choices are made would be another development world). Writes each result's ``final_sim``,
+    ``final_world_baselines`` and ``final`` (when, which world, whether it existed before this
+    call, the training code) into ``<out>/results.json`` and re-renders the document."""
+    plan = load_plan(plan_path)
+    fw = plan.get("final_world")
+    if not fw:
+        raise UserError(f"{plan_path}: --final needs a final_world (dataroot and seed) in the plan")
+    out_dir = Path(out)
+    path = out_dir / "results.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    have = {(r["name"], r["seed"]) for r in doc.get("results", [])}
+    missing = [(run["name"], seed) for seed, run in plan_jobs(plan) if (run["name"], seed) not in have]
+    if not doc.get("complete") or missing:
+        raise UserError(f"{path}: --final runs only after every run of the plan has finished; missing {missing[:5]}"
+                        + (" (the document is partial: run the plan without --shard first)" if not doc.get("complete") else ""))
+    existed = ensure_world(plan, fw)
+    final_plan = {**plan, "test_world": fw}
+    for r in doc["results"]:
+        if not r.get("final_sim"):
+            r["final_sim"] = sim_on_world(final_plan, r["ckpt"], out_dir / "runs" / f"{_slug(r['name'])}-seed{r['seed']}"
+                                          / "sim-final")
+            atomic_write_text(str(path), json.dumps(doc, indent=1))
+    before = doc.get("final_world_baselines") or {}
+    doc["final_world_baselines"] = sim_baselines(final_plan, out_dir / "final", before)
+    doc["final"] = doc.get("final") or {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                                        "dataroot": fw["dataroot"], "seed": fw.get("seed"), "existed_before": existed,
+                                        "commit": code_commit(), "machine": machine()}
+    atomic_write_text(str(path), json.dumps(doc, indent=1))
+    render(out)
     return doc
 
 
@@ -335,8 +425,16 @@ def experiments_main(argv: list[str]) -> None:
     ap.add_argument("--fresh", action="store_true", help="run every (run, seed), ignoring results already in <out>")
     ap.add_argument("--shard", default=None, help="I/N: run every N-th job from the I-th (N processes share the "
                                                   "cores); a last run without --shard writes the document")
+    ap.add_argument("--final", action="store_true", help="once every run has finished: drive every checkpoint "
+                    "and the sim baselines on the plan's final_world (generated then)")
     ap.add_argument("extra", nargs="*", help="extra coirl fit arguments for every run (after --)")
     args = ap.parse_args(argv)
+    if args.final:
+        if not args.plan:
+            ap.error("--final needs --plan")
+        run_final(args.plan, args.out)
+        print(f"final world: results in {Path(args.out) / 'results.md'}")
+        return
     if args.render_only:
         render(args.out)
         print(f"re-rendered {Path(args.out) / 'results.md'}")

@@ -59,6 +59,31 @@ def sign_flip_p(a: list[float], c: float) -> float:
     return hits / 2 ** len(d)
 
 
+PAIRED_DRAWS = 20_000  # Monte Carlo sign patterns of a paired test with more than 2^14 patterns
+PAIRED_SEED = 0
+
+
+def paired_sign_flip_p(a: list[float], b: list[float], draws: int = PAIRED_DRAWS, seed: int = PAIRED_SEED) -> float:
+    """Two-sided p of ``mean(a - b)`` for paired values (one pair per scene: a planner's score
+    and a baseline's on the same scene): the share of sign patterns of the differences whose
+    absolute mean is at least the observed one. Exact over all 2^n patterns up to n = 14; else
+    ``(1 + hits) / (1 + draws)`` over ``draws`` random patterns (a fixed RNG seed, so the same p
+    every time; never below ``1 / (1 + draws)``). Pairs with a zero difference count as either sign."""
+    import numpy as np
+
+    if len(a) != len(b):
+        raise ValueError(f"paired_sign_flip_p: {len(a)} values against {len(b)}: a paired test needs one pair each")
+    d = [float(x) - float(y) for x, y in zip(a, b)]
+    if len(d) <= 14:
+        return sign_flip_p(d, 0.0)
+    d_arr = np.asarray(d)
+    observed = abs(d_arr.mean())
+    signs = np.random.default_rng(seed).choice((-1.0, 1.0), size=(draws, len(d)))
+    means = np.abs(signs @ d_arr) / len(d)
+    hits = int(np.sum(means >= observed - 1e-9 * max(1.0, observed)))
+    return (1 + hits) / (1 + draws)
+
+
 def smallest_p(n_a: int, n_b: int | None = None) -> float:
     """The smallest p these exact tests can return: ``2 / C(n_a + n_b, n_a)`` for equal groups
     (the extreme split and its mirror tie), ``1 / C(...)`` for unequal ones, ``2 / 2^n_a``

@@ -12,16 +12,32 @@ from __future__ import annotations
 
 import statistics
 
-from coirl.experiments.stats import holm, permutation_p, sign_flip_p, smallest_p
+from coirl.experiments.stats import PAIRED_DRAWS, holm, paired_sign_flip_p, permutation_p, sign_flip_p, smallest_p
 
 ALPHA = 0.05  # a plan may set its own `alpha`
 WANTS = ("lower", "higher", "not higher", "not lower")
 
 
-def comparison(key: str, a: list[float], b: list[float] | None = None, c: float | None = None) -> dict:
+def comparison(key: str, a: list[float], b: list[float] | None = None, c: float | None = None,
+               paired: bool = False) -> dict:
     """One comparison: ``a`` against the values ``b`` or the constant ``c``; ``key`` names it
-    uniquely in the document (section, rows and metric)."""
-    return {"key": key, "a": list(a), "b": None if b is None else list(b), "c": c}
+    uniquely in the document (section, rows and metric). ``paired``: ``a[i]`` and ``b[i]`` are
+    one unit's two values (a scene's score under two planners), tested by the paired sign flip
+    (:func:`coirl.experiments.stats.paired_sign_flip_p`) instead of the permutation over seeds."""
+    return {"key": key, "a": list(a), "b": None if b is None else list(b), "c": c, "paired": bool(paired)}
+
+
+def _p(c: dict) -> float:
+    if c.get("paired"):
+        return paired_sign_flip_p(c["a"], c["b"])
+    return permutation_p(c["a"], c["b"]) if c["b"] is not None else sign_flip_p(c["a"], c["c"])
+
+
+def _smallest(c: dict) -> float:
+    if c.get("paired"):
+        n = len(c["a"])
+        return smallest_p(n) if n <= 14 else 1.0 / (1 + PAIRED_DRAWS)
+    return smallest_p(len(c["a"]), None if c["b"] is None else len(c["b"]))
 
 
 def measured(comp: dict) -> bool:
@@ -36,12 +52,12 @@ def family(comps: list[dict]) -> dict[str, dict]:
     keys = [c["key"] for c in comps]
     if len(set(keys)) != len(keys):
         raise ValueError(f"verdicts: comparison keys repeat: {sorted(k for k in set(keys) if keys.count(k) > 1)}")
-    ps = [permutation_p(c["a"], c["b"]) if c["b"] is not None else sign_flip_p(c["a"], c["c"]) for c in comps]
+    ps = [_p(c) for c in comps]
     out = {}
     for c, p, adj in zip(comps, ps, holm(ps)):
         base = statistics.mean(c["b"]) if c["b"] is not None else float(c["c"])
         out[c["key"]] = {"p": p, "holm": adj, "m": len(ps), "diff": statistics.mean(c["a"]) - base,
-                         "smallest": smallest_p(len(c["a"]), None if c["b"] is None else len(c["b"]))}
+                         "smallest": _smallest(c)}
     return out
 
 

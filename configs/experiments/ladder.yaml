@@ -28,3 +28,28 @@ runs:
   # the best open-loop row of docs/results.md (demo_plus.yaml: no masks, the acting competition
   # exchanging the whole decision path, displacement imitation in the reward, G = 32)
   - {name: camera combination, config: configs/demo_plus.yaml}
+ladder:
+  rows: [expert, expert_tracked, blind, privileged LAW, privileged CoIRL-AD, camera LAW ego status, camera LAW,
+         camera CoIRL-AD, camera combination, cv]
+  # six comparisons named before any run (5 seeds against 5: the permutation test's smallest p is
+  # 2/252 = 0.008, below 0.05 after Holm over at most 6 comparisons of that kind)
+  comparisons:
+    - {label: what perception costs, a: privileged LAW, b: camera LAW}
+    - {label: what training on logged states costs, a: expert_tracked, b: privileged LAW}
+    - {label: the convention check (the blind planner against the camera planner), a: blind, b: camera LAW}
+    - {label: what the ego status adds to the cameras, a: camera LAW ego status, b: camera LAW}
+    - {label: what CoIRL-AD adds with perfect perception, a: privileged CoIRL-AD, b: privileged LAW}
+    - {label: what CoIRL-AD adds with the cameras, a: camera CoIRL-AD, b: camera LAW}
+  # the camera planner driven again with one thing from the log (each against its own run)
+  diagnostics:
+    row: camera LAW
+    variants:
+      - {name: oracle command, args: [--command, log]}
+      - {name: speed from the log, args: [--decouple, speed_from_log]}
+      - {name: lateral from the log, args: [--decouple, lateral_from_log]}
+      - {name: start 0.75 m left and 4 degrees, args: ["--start_offset=0.75,4"]}
+      - {name: start 0.75 m right and -4 degrees, args: ["--start_offset=-0.75,-4"]}
+sections: [caveats, ladder, ladder_verdicts, diagnostics, notes, planners, training]
+caveats:
+  - Every row trained 300 iterations of batch 8 (half the demo's budget), so its open-loop figures are not
+    the demo's (docs/demo.md).
