@@ -31,6 +31,7 @@ def _run(name: str, seed: int, pdms: tuple[float, ...], **kw) -> dict:
 LADDER = {"rows": ["expert_tracked", "A", "B", "cv"],
           "comparisons": [{"label": "what A costs", "a": "A", "b": "B"},
                           {"label": "what the log costs", "a": "expert_tracked", "b": "A"}],
+          "decomposition": {"ceiling": "expert_tracked", "middle": "B", "floor": "A"},
           "diagnostics": {"row": "A", "variants": [{"name": "oracle command", "args": ["--command", "log"]}]}}
 
 
@@ -76,6 +77,9 @@ def test_ladder_tables_verdicts_and_diagnostics_follow_the_numbers():
             " no significant difference |") in md
     assert "Holm over 3" in md
     assert "- What A costs: A 0.220 against B 0.520 PDMS, a difference of -0.300; significant after the correction" in md
+    # A loses 0.8 - 0.22 = 0.58; B still loses 0.8 - 0.52 = 0.28 (48 %), 0.30 (52 %) lies between B and A
+    assert ("- Of the 0.580 PDMS A loses against tracked expert (0.220 against 0.800), 0.280 (48 %) is still lost by B "
+            "(0.520), and +0.300 (52 %) lies between B and A.") in md
     # the diagnostic: gain 0.3 on every seed; gap to the tracked expert 0.8 - (0.2 + 0.01 s)
     shares = [0.3 / (0.6 - 0.01 * s) for s in range(5)]
     mean = sum(shares) / 5
@@ -99,11 +103,13 @@ def test_ladder_fields_are_checked(tmp_path):
     check({**plan, "ladder": {**LADDER, "rows": ["A", "C"]}}, r"ladder.rows\[1\]: 'C' is neither")
     check({**plan, "ladder": {**LADDER, "comparisons": [{"label": "x", "a": "A", "b": "expert"}]}},
           r"ladder.comparisons\[0\].b")
+    check({**plan, "ladder": {**LADDER, "decomposition": {"ceiling": "expert", "middle": "A", "floor": "B"}}},
+          "ladder.decomposition.ceiling")
     check({**plan, "ladder": {**LADDER, "diagnostics": {"row": "cv", "variants": [{"name": "v"}]}}},
           "ladder.diagnostics.row")
     check({**plan, "ladder": {**LADDER, "diagnostics": {**LADDER["diagnostics"], "seeds": [9]}}},
           "ladder.diagnostics.seeds")
-    check({**plan, "sim": {"baselines": ["cv"]}, "ladder": {**LADDER, "rows": ["A"], "comparisons": []}},
+    check({**plan, "sim": {"baselines": ["cv"]}, "ladder": {"rows": ["A"], "diagnostics": LADDER["diagnostics"]}},
           "needs the tracked expert")
 
 

@@ -7,6 +7,7 @@ diagnostic runs of one row. Declared by the plan::
       comparisons:                       # judged with the document's other verdicts (Holm)
         - {label: what perception costs, a: privileged LAW, b: camera LAW}
         - {label: what training on logged states costs, a: expert_tracked, b: privileged LAW}
+      decomposition: {ceiling: expert_tracked, middle: privileged LAW, floor: camera LAW}
       diagnostics:                       # coirl sim of one row's checkpoints with other options
         row: camera LAW
         seeds: [0, 1]                    # default: the plan's
@@ -78,6 +79,11 @@ def validate(path: str, plan: dict) -> None:
                 raise UserError(f"{path}: ladder.comparisons[{i}].{side}: {c.get(side)!r} is neither a run nor a sim baseline")
         if not c.get("label"):
             raise UserError(f"{path}: ladder.comparisons[{i}]: needs a label")
+    dec = spec.get("decomposition")
+    if dec is not None:
+        for k in ("ceiling", "middle", "floor"):
+            if (dec or {}).get(k) not in known:
+                raise UserError(f"{path}: ladder.decomposition.{k}: {(dec or {}).get(k)!r} is neither a run nor a sim baseline")
     diag = spec.get("diagnostics")
     if diag:
         if diag.get("row") not in runs:
@@ -228,7 +234,28 @@ def ladder_verdicts(doc: dict, ctx: dict) -> list[str]:
     m = len(ctx["tests"])
     return ["## Where driving is lost", "",
             f"PDMS differences, `a - b`; tests corrected together with every other verdict of this document (Holm over {m}).",
-            "", *table(["question", "a vs b", "over", *columns(m), "verdict"], lines), "", *said, ""]
+            "", *table(["question", "a vs b", "over", *columns(m), "verdict"], lines), "", *said, "",
+            *decomposition(doc), ""]
+
+
+def decomposition(doc: dict) -> list[str]:
+    """The plan's ``ladder.decomposition`` (``{ceiling, middle, floor}``: e.g. the tracked expert,
+    privileged IL, camera IL): the floor's PDMS loss against the ceiling split at the middle row,
+    ``ceiling - middle`` (what the middle row still loses with its perception) and ``middle - floor``."""
+    spec = _spec(doc["plan"]).get("decomposition")
+    if not spec:
+        return []
+    vals = {k: seed_means(per_seed_scenes(doc, spec[k])) for k in ("ceiling", "middle", "floor")}
+    if not all(vals.values()):
+        return []
+    c, mid, f = (statistics.mean(vals[k]) for k in ("ceiling", "middle", "floor"))
+    total = c - f
+    if abs(total) < 1e-9:
+        return [f"- {label(spec['floor'])} scores as {label(spec['ceiling'])} ({c:.3f}): no loss to split."]
+    return [f"- Of the {total:.3f} PDMS {label(spec['floor'])} loses against {label(spec['ceiling'])} ({f:.3f} against "
+            f"{c:.3f}), {c - mid:.3f} ({(c - mid) / total * 100:.0f} %) is still lost by {label(spec['middle'])} "
+            f"({mid:.3f}), and {mid - f:+.3f} ({(mid - f) / total * 100:.0f} %) lies between {label(spec['middle'])} "
+            f"and {label(spec['floor'])}."]
 
 
 def _share_removed(doc: dict, variant: str, row: str) -> tuple[list[float], list[float]]:

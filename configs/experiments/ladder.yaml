@@ -40,6 +40,8 @@ ladder:
     - {label: what the ego status adds to the cameras, a: camera LAW ego status, b: camera LAW}
     - {label: what CoIRL-AD adds with perfect perception, a: privileged CoIRL-AD, b: privileged LAW}
     - {label: what CoIRL-AD adds with the cameras, a: camera CoIRL-AD, b: camera LAW}
+  # the camera planner's loss against the tracked expert, split at privileged IL
+  decomposition: {ceiling: expert_tracked, middle: privileged LAW, floor: camera LAW}
   # the camera planner driven again with one thing from the log (each against its own run)
   diagnostics:
     row: camera LAW
