@@ -260,7 +260,8 @@ def decomposition(doc: dict) -> list[str]:
 
 def _share_removed(doc: dict, variant: str, row: str) -> tuple[list[float], list[float]]:
     """Per seed: the variant's PDMS minus the row's, and that as a share of the row's gap to the tracked expert."""
-    ceiling = statistics.mean(seed_means(per_seed_scenes(doc, CEILING)))
+    top = seed_means(per_seed_scenes(doc, CEILING))
+    ceiling = statistics.mean(top) if top else None  # a partial document may not have the baselines yet
     base = {r["seed"]: statistics.mean(seed_means([r["sim"]["per_scene"]])) for r in runs_of(doc["results"], row)
             if r.get("sim")}
     gains, shares = [], []
@@ -268,8 +269,8 @@ def _share_removed(doc: dict, variant: str, row: str) -> tuple[list[float], list
         if d["seed"] in base:
             g = statistics.mean(seed_means([d["sim"]["per_scene"]])) - base[d["seed"]]
             gains.append(g)
-            gap = ceiling - base[d["seed"]]
-            if abs(gap) > 1e-9:
+            gap = None if ceiling is None else ceiling - base[d["seed"]]
+            if gap is not None and abs(gap) > 1e-9:
                 shares.append(g / gap)
     return gains, shares
 

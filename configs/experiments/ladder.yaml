@@ -45,6 +45,7 @@ ladder:
   # the camera planner driven again with one thing from the log (each against its own run)
   diagnostics:
     row: camera LAW
+    seeds: [0, 1, 2]  # 3 of the 5 seeds: five sims of 56 camera scenes a seed fit the session's time only so
     variants:
       - {name: oracle command, args: [--command, log]}
       - {name: speed from the log, args: [--decouple, speed_from_log]}
