@@ -19,7 +19,7 @@ import torch
 from coirl.cli import run
 from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy
 from coirl.sim.batch import ViewSpec, history_and_command
-from coirl.sim.loop import Inputs, expert_rear_state, route_target, run_scene
+from coirl.sim.loop import Inputs, expert_plan, expert_rear_state, route_target, run_scene
 from coirl.sim.metrics import scene_metrics
 from coirl.sim.planners import Planner, expert_planner
 from coirl.sim.scenes import load_scene, open_world
@@ -105,6 +105,29 @@ def test_command_and_history_at_the_logged_poses_are_the_caches(sim_world, tiny_
             np.testing.assert_allclose(his.numpy(), a["ego_his_trajs"][rows[kf]], atol=1e-4)
             cmds.append(cmd)
     assert sorted(set(cmds)) == [0, 1, 2]
+
+
+def test_the_planners_label_is_the_plan_the_tracked_expert_drives(sim_world, tiny_world):
+    """The convention check behind every closed-loop row: at every logged keyframe the cache's
+    imitation label ``ego_fut_trajs`` (what each planner learns to output: per-step lidar
+    displacements) equals, where ``ego_fut_masks`` is set, ``expert_plan`` at that pose (what the
+    tracked expert hands the tracker). A planner that outputs its label exactly therefore drives as
+    the tracked expert: frames, step timing and units agree between training and the simulator."""
+    from coirl.datamodules import NuScenesDataModule
+
+    _, scenes = sim_world
+    dm = NuScenesDataModule(dataroot=str(tiny_world), image_size=(64, 36), image_cache=False)
+    dm.indices("val")
+    a, meta = dm.cache.arrays, dm.cache.meta
+    checked = 0
+    for name, sc in scenes.items():
+        rows = np.flatnonzero(a["scene_idx"] == meta["scenes"].index(name))
+        for kf in range(sc.keyframes):
+            plan = expert_plan(sc, expert_rear_state(sc, kf * 5), kf * 5)
+            mask = a["ego_fut_masks"][rows[kf]].astype(bool)
+            np.testing.assert_allclose(plan[mask], a["ego_fut_trajs"][rows[kf]][mask], atol=2e-3, err_msg=f"{name} {kf}")
+            checked += int(mask.sum())
+    assert checked > 300  # most of the 80 keyframes' 6 steps are inside their scenes
 
 
 # ----------------------------------------------------------------------------- batch
