@@ -28,9 +28,15 @@ runs:
   # the best open-loop row of docs/results.md (demo_plus.yaml: no masks, the acting competition
   # exchanging the whole decision path, displacement imitation in the reward, G = 32)
   - {name: camera combination, config: configs/demo_plus.yaml}
+  # added after the rows above had run (choices): privileged LAW scored open-loop L2 2.9 m, above
+  # constant velocity's 2.3 and the blind planner's 1.4; the ego's velocities straight into the
+  # actor (as camera LAW ego status) ask whether its encoder failed to read the ego's speed
+  - {name: privileged LAW ego status, config: configs/law.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none,
+            --model.ego_status, history]}
 ladder:
-  rows: [expert, expert_tracked, blind, privileged LAW, privileged CoIRL-AD, camera LAW ego status, camera LAW,
-         camera CoIRL-AD, camera combination, cv]
+  rows: [expert, expert_tracked, blind, privileged LAW, privileged LAW ego status, privileged CoIRL-AD,
+         camera LAW ego status, camera LAW, camera CoIRL-AD, camera combination, cv]
   # six comparisons named before any run (5 seeds against 5: the permutation test's smallest p is
   # 2/252 = 0.008, below 0.05 after Holm over at most 6 comparisons of that kind)
   comparisons:
@@ -52,7 +58,17 @@ ladder:
       - {name: lateral from the log, args: [--decouple, lateral_from_log]}
       - {name: start 0.75 m left and 4 degrees, args: ["--start_offset=0.75,4"]}
       - {name: start 0.75 m right and -4 degrees, args: ["--start_offset=-0.75,-4"]}
-sections: [caveats, ladder, ladder_verdicts, diagnostics, notes, planners, training]
+choices:
+  - chose: 'the row "privileged LAW ego status" (privileged LAW with model.ego_status history), added to the plan'
+    rows: [privileged LAW ego status]
+    from: all 35 runs of the seven rows above, after they had run
+    read: [test, test_world]
+    note: >-
+      Read: the training world's open-loop test table (privileged LAW's IL actor at L2 2.886 m, above constant
+      velocity's 2.293 and the blind planner's 1.417) and the development world's closed-loop table. The row
+      enters no comparison of the Verdicts (the six were named before any run), so it does not change their
+      correction; its figures are measured, not judged.
+sections: [caveats, ladder, ladder_verdicts, diagnostics, choices, notes, planners, training]
 caveats:
   - Every row trained 300 iterations of batch 8 (half the demo's budget), so its open-loop figures are not
     the demo's (docs/demo.md).
