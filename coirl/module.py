@@ -67,7 +67,7 @@ class CoIRLModule(pl.LightningModule):
         strategy: str = "decoupled", rl_start_step: int = 0, rl_init_from_il: bool = False,
         rl_method: str = "adcgs", sampling: str = "step_aware", pg_estimator: str = "score_function",
         group_size: int = 32, alpha: float = 0.2, wm_state_grad: bool = True, wm_on_rl: bool = False,
-        critic_on_imagined: bool = False, gamma: float = 0.5, imagination_horizon: int = 1,
+        critic_on_imagined: bool = False, gamma: float = 0.5, imagination_horizon: int = 1, policy_gradient: bool = True,
         beta: float = 0.005, rl_weight: float = 1.0, critic_weight: float = 1.0, ppo_clip: float = 0.2,
         cql_alpha: float = 1.0, reward: RewardConfig = RewardConfig(), pggs_form: str = "paper",
         # optimisation (LAW: AdamW 5e-5, backbone x0.1, 500 warm-up iterations, cosine, clip 35)

@@ -274,7 +274,8 @@ def rl_objective(planner: nn.Module, nets: Nets, batch: dict, cur: dict, prev: d
     actor's output ``cur`` (and, with ``prev``, beta L_bc on frame T-3).
 
     Returns (the weighted parts ``act``, ``cri``, ``bc``, ``bc_prev``; diagnostics). Reads
-    ``rl_method``, ``rl_weight``, ``beta``, ``pg_estimator``, ``prev_frame_loss``,
+    ``rl_method``, ``rl_weight``, ``policy_gradient`` (false: ``act`` weighted 0, the control that
+    turns the policy gradient off and keeps beta and every other term), ``beta``, ``pg_estimator``, ``prev_frame_loss``,
     ``critic_on_imagined``, ``imagination_horizon`` (H > 1: ``actor`` re-plans, see :func:`rollout`)
     and what :func:`rollout` and the method read.
     """
@@ -293,7 +294,9 @@ def rl_objective(planner: nn.Module, nets: Nets, batch: dict, cur: dict, prev: d
     diag.update(method_diag)
     diag["advantage_abs"] = advantage.abs().mean()
     w = hp["rl_weight"]
-    parts = {"act": w * terms["act"], "cri": terms.get("cri", torch.zeros((), device=ro.actions.device)),
+    # model.policy_gradient false: the control of issue 31, the actor term off and every other term kept
+    w_act = w if hp.get("policy_gradient", True) else 0.0
+    parts = {"act": w_act * terms["act"], "cri": terms.get("cri", torch.zeros((), device=ro.actions.device)),
              "bc": w * hp["beta"] * bc}
     if bc_prev is not None:
         parts["bc_prev"] = w * hp["beta"] * bc_prev

@@ -456,3 +456,23 @@ def test_train_slice_metrics_are_logged_apart_from_val():
     assert m._slice_seen
     assert int(m.metrics["trainslice_il"].compute()["train_slice/il/count"]) == 2
     assert m.metrics["val_il"].update_count == 0
+
+
+def test_policy_gradient_off_zeroes_the_actor_term_and_keeps_every_other():
+    """``model.policy_gradient false`` (issue 31's control): the weighted actor term is 0 and sends
+    no gradient, while the critic and BC terms equal those of the same module with it on (beta
+    kept), to the last bit."""
+    b = make_batch()
+    on = tiny_module()
+    off = tiny_module(policy_gradient=False)
+    torch.manual_seed(1)
+    parts_on, _ = _rl_losses(on, b, _outputs(on, b)["rl"])
+    torch.manual_seed(1)
+    parts_off, _ = _rl_losses(off, b, _outputs(off, b)["rl"])
+    assert float(parts_on["act"]) != 0.0 and float(parts_off["act"]) == 0.0
+    for k in ("cri", "bc"):
+        assert torch.equal(parts_on[k], parts_off[k]), k
+    assert _grads(off, parts_off["act"] + parts_off["bc"])["rl"] is True  # BC still trains the RL actor
+    parts_off, _ = _rl_losses(off, b, _outputs(off, b)["rl"])
+    assert _grads(off, parts_off["act"]) == {"backbone": False, "il": False, "rl": False, "critic": False,
+                                             "wm": False, "ref": False}
