@@ -299,7 +299,8 @@ def diagnostics_section(doc: dict, ctx: dict) -> list[str]:
     base = [r for r in runs_of(doc["results"], row) if r.get("sim")]
     return ["## Diagnostic runs", "",
             f"The checkpoints of `{row}` (PDMS {agg(seed_means([r['sim']['per_scene'] for r in base]))} over its "
-            f"{len(base)} seeds) driven again with one sim option changed. *Share of the loss removed*: the gain over "
+            f"{len(base)} seeds; the variants drove seeds "
+            f"{sorted({d['seed'] for d in doc.get('diagnostics') or [] if d.get('sim')})}) driven again with one sim option changed. *Share of the loss removed*: the gain over "
             f"the row's own seed as a share of that seed's gap to the tracked expert (mean ± std over seeds). "
             "*Steered back*: scenes whose route offset 3 s after an offset start is at most half the start's. Tests: "
             f"paired over scenes, corrected with the document's other verdicts (Holm over {m}).", "",

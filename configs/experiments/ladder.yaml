@@ -72,3 +72,42 @@ sections: [caveats, ladder, ladder_verdicts, diagnostics, choices, notes, planne
 caveats:
   - Every row trained 300 iterations of batch 8 (half the demo's budget), so its open-loop figures are not
     the demo's (docs/demo.md).
+  - >-
+    Privileged LAW, the planner with perfect perception, did not learn at this budget as a perception
+    ceiling should: its open-loop L2 avg (the Planners section) is above constant velocity's. The comparison
+    "what perception costs" therefore measures this encoder at this budget, not the cost of perception.
+    The row added after the runs (privileged LAW ego status, Choices) reads the ego's velocities directly.
+notes: |
+  Machine and code. Every run: this project's 2-core AMD EPYC (KVM, AVX-512) machine of 2026-12-21, no
+  GPU, two or three runs at a time with --num_threads 1. Every checkpoint was trained with the training
+  code of commit b742127 (git diff b742127 over coirl/, callbacks/, datamodules/ and configs/, leaving out
+  coirl/sim/, coirl/experiments/ and configs/experiments/, is empty up to the commit that ran the last
+  row, 1870173). The runs' stamps differ (b742127+dirty, 7274740+dirty, 279e12a) because coirl/sim/ was
+  edited while the plan ran: the --decouple option, whose default drives bit for bit as before (checked
+  on 8 scenes x 3 planners x both agent modes), and the steered-back fields of the scene metrics, which
+  add keys and change no score. The diagnostic runs ran with the sim code of 279e12a. No figure here
+  predates a change to the training path.
+
+  The development world decided one thing: the added row (Choices). No choice read the final world,
+  which this plan never drives (a plan that makes choices does, with --final: docs/closed_loop.md).
+
+  Reading. Every trained planner fails in closed loop, with perfect perception as with the cameras:
+  PDMS 0.05-0.13 against the tracked expert's 0.844, colliding at fault in about half the scenes or more
+  (NC) and leaving the drivable area in most (DAC), most often first on a curve (the taxonomy). The tracked
+  expert against privileged LAW is the one significant comparison of the six named before the runs.
+  Privileged LAW with the ego's velocities reaches open-loop L2 near the blind planner's, and still
+  scores as privileged LAW in closed loop. So at this budget the closed-loop failure is not perception's:
+  a planner trained only on the expert's logged states fails wherever its plans take it. The blind
+  planner leads the trained rows, which is the pattern the issue asked to check for a convention bug:
+  at every logged keyframe the imitation label equals the plan the tracked expert drives
+  (tests/test_sim.py::test_the_planners_label_is_the_plan_the_tracked_expert_drives), and the batch,
+  history and command the simulator builds equal the DataModule's (tests/test_sim.py), so training and
+  the simulator agree on frames, timing and units; the blind planner's lead is not significant here.
+
+  Where camera LAW loses (Diagnostic runs, seeds 0-2). Its path, not its speed: driving its speed on
+  the log's path (lateral from the log) lifts its PDMS by 0.249, a third of its gap to the tracked
+  expert, the one significant diagnostic; the log's speed on its own path adds 0.040 (not
+  significant), and the log's command changes nothing measurable (-0.012). Started 0.75 m and 4
+  degrees off the logged pose it steers back in 2 % (left) and 6 % (right) of the scenes: it has never
+  seen a pose off the lane, and a lateral error, once made, stays. This is the failure the
+  next issue (RL on the states the planner reaches) targets.
