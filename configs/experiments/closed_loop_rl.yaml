@@ -6,6 +6,8 @@
 # (multi-step imagination H = 2; the PDM score as the reward), both together, and each combination row's
 # control: the same with model.policy_gradient false (one change: beta and every other value kept).
 # Both perception settings; 5 seeds; the ladder's budget; closed loop on the development world.
+# The privileged rows read the ego's velocities (model.ego_status history): without them privileged LAW
+# did not learn at this budget (docs/ladder/results.md, its added row).
 dataroot: data/synth-demo
 preset: demo
 seeds: [0, 1, 2, 3, 4]
@@ -28,16 +30,16 @@ runs:
      args: [--model.imagination_horizon, "2", --model.reward.kind, pdm]}
   - {name: camera combination H2 pdm control, config: configs/demo_plus.yaml,
      args: [--model.imagination_horizon, "2", --model.reward.kind, pdm, --model.policy_gradient, "false"]}
-  - {name: privileged LAW, config: configs/law.yaml, args: &priv [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none]}
+  - {name: privileged LAW, config: configs/law.yaml, args: &priv [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history]}
   - {name: privileged CoIRL-AD, config: configs/coirl.yaml, args: *priv}
   - {name: privileged combination, config: configs/demo_plus.yaml, args: *priv}
   - {name: privileged combination control, config: configs/demo_plus.yaml,
-     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.policy_gradient, "false"]}
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.policy_gradient, "false"]}
   - {name: privileged combination H2 pdm, config: configs/demo_plus.yaml,
-     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history,
             --model.imagination_horizon, "2", --model.reward.kind, pdm]}
   - {name: privileged combination H2 pdm control, config: configs/demo_plus.yaml,
-     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history,
             --model.imagination_horizon, "2", --model.reward.kind, pdm, --model.policy_gradient, "false"]}
 ladder:
   rows: [expert_tracked, camera LAW, camera CoIRL-AD, camera combination, camera combination control,
