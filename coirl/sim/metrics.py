@@ -129,28 +129,30 @@ def offroad_event(run: SceneRun, inside: np.ndarray) -> dict | None:
     if inside.all():
         return None
     t = run.t0 + int(np.argmin(inside))
-    e = run.ego[t]
-    cx, cy = centre_from_rear(*e[:3])
     r = run.scene.route
-    s = float(path_arclength(r.xy, r.s, np.array([[cx, cy]]))[0])
-    x, y, yaw = (float(v) for v in r.pose(s))
+    s, offset = route_position(run, t)
     near = np.abs(r.s - s) <= OFFROAD_KAPPA_WINDOW
     kappa = float(np.abs(r.kappa[near]).max()) if near.any() else float(abs(np.interp(s, r.s, r.kappa)))
-    return {"step": t, "time_s": round(t * DT, 2), "route_s": s,
-            "route_offset_m": float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y)), "route_abs_kappa": kappa}
+    return {"step": t, "time_s": round(t * DT, 2), "route_s": s, "route_offset_m": offset, "route_abs_kappa": kappa}
 
 
 RECOVERY_TIMES_S = (0.0, 1.0, 2.0, 3.0)
 
 
-def route_offset(run: SceneRun, t: int) -> float:
-    """The ego box centre's signed distance from the route at step ``t`` (m, left positive):
-    its offset from the route's point at the centre's projection, across the route's heading."""
+def route_position(run: SceneRun, t: int) -> tuple[float, float]:
+    """The ego box centre at step ``t`` in the route's frame: its arc length ``s`` along the route
+    (its projection) and its signed distance from the route there (m, left positive, across the
+    route's heading)."""
     cx, cy = centre_from_rear(*run.ego[t, :3])
     r = run.scene.route
     s = float(path_arclength(r.xy, r.s, np.array([[cx, cy]]))[0])
     x, y, yaw = (float(v) for v in r.pose(s))
-    return float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y))
+    return s, float(-math.sin(yaw) * (cx - x) + math.cos(yaw) * (cy - y))
+
+
+def route_offset(run: SceneRun, t: int) -> float:
+    """The ego box centre's signed distance from the route at step ``t`` (:func:`route_position`)."""
+    return route_position(run, t)[1]
 
 
 def recovery(run: SceneRun) -> dict:
