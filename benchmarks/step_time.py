@@ -6,7 +6,7 @@ imagination, critic, rewards) and the deployed-planner latency ratio.
 Paper: 2.0 (Table "Training time"); target: at most 1.3.
 
     python benchmarks/step_time.py [--sizes demo paper] [--steps 5] [--perceptions cameras privileged blind]
-                                   [--horizons 1 2 4]
+                                   [--horizons 1 2 4] [--no-profile]
 
 ``--horizons``: CoIRL-AD with ``model.imagination_horizon`` H (issue 31: G chains of H re-plans in
 the world model), each H interleaved with LAW and H = 1 in the same rounds; one line
@@ -441,6 +441,9 @@ def main() -> None:
     ap.add_argument("--crop-height", type=int, default=80, help="throughput: image height of the sky-crop settings")
     ap.add_argument("--horizons", nargs="+", type=int, default=[1],
                     help="model.imagination_horizon values of CoIRL-AD timed against LAW (1 always included)")
+    ap.add_argument("--no-profile", action="store_true",
+                    help="skip the forward profile and the deployed-planner latency (benchmarks/planner_latency.py "
+                         "measures it): at the paper's size on a CPU they take minutes")
     ap.add_argument("--perceptions", nargs="+", default=["cameras"], choices=["cameras", "privileged", "blind"],
                     help="model.perception kinds timed beside the camera path (LAW and CoIRL-AD each)")
     args = ap.parse_args()
@@ -488,6 +491,8 @@ def main() -> None:
             for hz in sorted(set(args.horizons) | {1}):
                 key = "coirl" if hz == 1 else f"coirl_H{hz}"
                 print(f"step_time_ratio_{size}_H{hz}: {med[key] / med['law']:.3f}")
+        if args.no_profile:
+            continue
         coirl.eval()
         law.eval()
         with torch.no_grad():

@@ -200,3 +200,88 @@ def test_final_world_is_driven_once_and_only_after_every_run(tmp_path, monkeypat
         path.write_text(yaml.safe_dump({**plan, "final_world": fw}))
         with pytest.raises(UserError, match=match):
             load_plan(str(path))
+
+
+def _fake_fit(calls: list):
+    def fit(plan, run, seed, out, extra):
+        calls.append((run["name"], seed))
+        return {**_run(run["name"], seed, (0.3, 0.3, 0.3)), "config": run["config"], "commit": "c0",
+                "test": {"il": {"L2_avg": 1.0, "Col_avg": 1.0}}, "test_json": "", "diagnostics": [], "competition": None}
+    return fit
+
+
+def test_reuse_takes_another_plans_rows_only_when_they_were_trained_with_this_spec(tmp_path, monkeypatch):
+    """``reuse``: a row another plan trained with the same spec (its name aside) is taken, renamed
+    and marked, not trained again; another spec is refused; unknown rows are refused."""
+    import coirl.experiments.runner as ex
+    from coirl.experiments.plan import load_plan
+
+    calls: list = []
+    monkeypatch.setattr(ex, "_fit_and_test", _fake_fit(calls))
+    monkeypatch.setattr(ex, "write_plots", lambda results, out: [])
+    first = {"dataroot": "d", "seeds": [0, 1], "runs": [{"name": "X", "config": "a.yaml", "args": ["--k", "1"]}]}
+    (tmp_path / "first.yaml").write_text(yaml.safe_dump(first))
+    ex.run_plan(str(tmp_path / "first.yaml"), str(tmp_path / "one"))
+    assert calls == [("X", 0), ("X", 1)]
+    calls.clear()
+    second = {"dataroot": "d", "seeds": [0, 1, 2],
+              "runs": [{"name": "Y", "config": "a.yaml", "args": ["--k", "1"]}, {"name": "Z", "config": "b.yaml"}],
+              "reuse": [{"from": str(tmp_path / "one"), "rows": {"Y": "X"}}]}
+    (tmp_path / "second.yaml").write_text(yaml.safe_dump(second))
+    doc = ex.run_plan(str(tmp_path / "second.yaml"), str(tmp_path / "two"))
+    assert calls == [("Z", 0), ("Z", 1), ("Y", 2), ("Z", 2)]  # seed 2 of Y: the first plan has none
+    y = {r["seed"]: r for r in doc["results"] if r["name"] == "Y"}
+    assert y[0]["ckpt"] == "X-0.ckpt" and y[1]["ckpt"] == "X-1.ckpt" and y[2]["ckpt"] == "Y-2.ckpt"
+    assert y[0]["reused_from"] == {"from": str(tmp_path / "one"), "name": "X", "commit": "c0"}
+    assert "reused_from" not in y[2] and y[0]["spec"]["run"]["name"] == "Y"
+    calls.clear()
+    ex.run_plan(str(tmp_path / "second.yaml"), str(tmp_path / "two"))  # all finished: nothing runs
+    assert calls == []
+    second["runs"][0]["args"] = ["--k", "2"]  # another configuration under the reused name
+    (tmp_path / "second.yaml").write_text(yaml.safe_dump(second))
+    with pytest.raises(UserError, match="row 'X' seed 0 was trained with another spec"):
+        ex.run_plan(str(tmp_path / "second.yaml"), str(tmp_path / "three"))
+    second["reuse"] = [{"from": "one", "rows": {"W": "X"}}]
+    (tmp_path / "second.yaml").write_text(yaml.safe_dump(second))
+    with pytest.raises(UserError, match=r"reuse\[0\]\.rows: \['W'\] are not runs"):
+        load_plan(str(tmp_path / "second.yaml"))
+
+
+def test_final_world_rows_and_shards_drive_each_checkpoint_once(tmp_path, monkeypatch):
+    """``final_world.rows`` limits ``--final`` to those rows; two shards split them, and the
+    collecting call drives only the baselines, records the rows and the world's generation."""
+    import coirl.experiments.runner as ex
+
+    sims: list[tuple] = []
+
+    def fake_sim(plan, ckpt, out, planner="model", args=()):
+        sims.append((ckpt, planner))
+        return {"pdms": 0.4, "per_scene": _scenes((0.4, 0.4, 0.4))}
+
+    made: list[str] = []
+    monkeypatch.setattr(ex, "sim_on_world", fake_sim)
+    monkeypatch.setattr(ex, "ensure_world", lambda plan, world: bool(made) or made.append(world["dataroot"]) or False)
+    monkeypatch.setattr(ex, "write_plots", lambda results, out: [])
+    plan = {**{k: v for k, v in _doc()["plan"].items() if k != "ladder"}, "ladder": {"rows": ["A", "cv"]},
+            "runs": [{"name": "A", "config": "a.yaml"}, {"name": "B", "config": "b.yaml"}],
+            "final_world": {"dataroot": "final", "seed": 202, "rows": ["A"]}, "sections": ["ladder", "ladder_final"]}
+    path = tmp_path / "plan.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({**_doc(), "plan": plan, "plan_file": str(path), "complete": True}))
+    ex.run_final(str(path), str(out), shard=(1, 2))
+    assert sims == [("A-1.ckpt", "model"), ("A-3.ckpt", "model")]
+    ex.run_final(str(path), str(out), shard=(0, 2))
+    assert sims[2:] == [("A-0.ckpt", "model"), ("A-2.ckpt", "model"), ("A-4.ckpt", "model")]
+    assert made == ["final"]  # generated once, by the first shard
+    assert "final" not in json.loads((out / "results.json").read_text())  # shards write only their own files
+    sims.clear()
+    doc = ex.run_final(str(path), str(out))
+    assert sims == [(None, "expert_tracked"), (None, "cv")]
+    assert sorted(r["seed"] for r in doc["results"] if r.get("final_sim")) == [0, 1, 2, 3, 4]
+    assert all(not r.get("final_sim") for r in doc["results"] if r["name"] == "B")
+    assert doc["final"]["rows"] == ["A"] and doc["final"]["existed_before"] is False
+    with pytest.raises(UserError, match=r"final_world.rows: \['C'\] are not runs"):
+        path.write_text(yaml.safe_dump({**plan, "final_world": {**plan["final_world"], "rows": ["C"]}}))
+        ex.run_final(str(path), str(out))

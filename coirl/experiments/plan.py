@@ -12,7 +12,9 @@ What decides the results (a change reruns the rows it touches, :func:`run_spec`)
     longtail: {baseline: LAW, model: CoIRL-AD}      # optional: long-tail L2 / collision rows
     test_world: {dataroot: data/synth-demo-test, seed: 1, split: all}   # optional: a second world
     sim: {scenes: val, agents: log}                  # coirl sim on the test world
-    final_world: {dataroot: data/synth-final, seed: 202}   # optional: driven once by --final
+    final_world: {dataroot: data/synth-final, seed: 202, rows: [LAW]}   # optional: driven once by --final
+    reuse:                                           # optional: rows another plan has trained already
+      - {from: docs/ladder, rows: {LAW: LAW}}        # this plan's row: that plan's row (same spec)
 
 What the document says (:data:`REPORT_KEYS`, re-read from the plan file when re-rendering):
 ``sections`` (:mod:`coirl.experiments.report`), ``claims``, ``ablations``, ``baselines``,
@@ -30,6 +32,7 @@ import yaml
 
 from coirl.config import UserError
 from coirl.experiments.choices import validate as validate_choices
+from coirl.experiments.goal_report import validate as validate_goal
 from coirl.experiments.ladder_report import validate as validate_ladder
 from coirl.experiments.report import validate as validate_sections
 from coirl.experiments.rl_report import validate as validate_rl
@@ -70,18 +73,33 @@ def load_plan(path: str) -> dict[str, Any]:
             raise UserError(f"{path}: final_world.dataroot {fw['dataroot']} is the training or the development world")
         if tw is not None and fw["seed"] == tw.get("seed", 1):
             raise UserError(f"{path}: final_world.seed {fw['seed']} is the development world's: it must be another")
+        unknown = [r for r in fw.get("rows") or [] if r not in names]
+        if unknown:
+            raise UserError(f"{path}: final_world.rows: {unknown} are not runs of the plan")
+    for i, reuse in enumerate(plan.get("reuse") or []):
+        if not isinstance(reuse, dict) or not reuse.get("from") or not isinstance(reuse.get("rows"), dict):
+            raise UserError(f"{path}: reuse[{i}] needs `from` (another plan's --out) and `rows` (this plan's row: that one's)")
+        unknown = [r for r in reuse["rows"] if r not in names]
+        if unknown:
+            raise UserError(f"{path}: reuse[{i}].rows: {unknown} are not runs of this plan")
     if "alpha" in plan and not (isinstance(plan["alpha"], (int, float)) and 0 < plan["alpha"] < 1):
         raise UserError(f"{path}: alpha {plan['alpha']!r}: a significance level between 0 and 1")
     validate_sections(path, plan)
     validate_rl(path, plan)
     validate_choices(path, plan)
     validate_ladder(path, plan)
+    validate_goal(path, plan)
     return plan
 
 
 def plan_jobs(plan: dict) -> list[tuple[int, dict]]:
     """The plan's (seed, run) jobs, seed-major; a run with its own ``seeds`` runs only those."""
     return [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
+
+
+def final_rows(plan: dict) -> list[str]:
+    """The runs ``--final`` drives: ``final_world.rows`` (default every run of the plan)."""
+    return list((plan.get("final_world") or {}).get("rows") or [r["name"] for r in plan["runs"]])
 
 
 def run_spec(plan: dict, run: dict, seed: int, extra: list[str]) -> dict[str, Any]:

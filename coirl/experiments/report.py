@@ -21,6 +21,7 @@ from __future__ import annotations
 from coirl.config import UserError
 from coirl.experiments.aggregate import ACTOR_LABEL, agg, seed_values
 from coirl.experiments.choices import section as choices_section
+from coirl.experiments.goal_report import account_section, goal_comparisons as ladder_goal_comparisons, goal_section
 from coirl.experiments.ladder_report import (diagnostics_section, ladder_comparisons, ladder_final_section, ladder_section,
                                              ladder_verdicts)
 from coirl.experiments.rl_report import (closed_loop_section, control_comparisons, controls, exchanges_section,
@@ -204,6 +205,7 @@ SECTIONS = {
     "baselines": (baselines, baseline_comparisons), "longtail": (longtail, None), "training": (training, None),
     "plots": (plots, None), "ladder": (ladder_section, None), "ladder_verdicts": (ladder_verdicts, ladder_comparisons),
     "diagnostics": (diagnostics_section, None), "ladder_final": (ladder_final_section, None),
+    "ladder_goal": (goal_section, ladder_goal_comparisons), "ladder_account": (account_section, None),
 }
 DEFAULT_SECTIONS = ("caveats", "verdicts", "choices", "claims", "ablations", "notes", "planners", "convergence",
                     "competition", "baselines", "longtail", "training", "plots")
@@ -249,6 +251,12 @@ def header(doc: dict) -> list[str]:
         "", "L2 in metres, collision in percent (ST-P3 raster protocol, averaged over 1..2k steps); "
         "mean ± standard deviation over seeds. Baseline rows: constant velocity and per-command mean trajectory.", "",
     ]
+    reused: dict[tuple, set] = {}
+    for r in results:
+        if r.get("reused_from"):
+            reused.setdefault((r["name"], r["reused_from"]["from"], r["reused_from"]["name"]), set()).add(r.get("commit"))
+    lines += [f"- {name}: reused from `{src}` (its row `{old}`, trained with commit {', '.join(sorted(map(str, c)))}): "
+              "not trained again by this plan." for (name, src, old), c in reused.items()]
     return lines + [f"- {r['name']}: {r['note']}" for r in results if "note" in r]
 
 

@@ -12,17 +12,19 @@ match (:func:`run_spec`), so an interrupted plan continues where it stopped (``-
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import os
 import re
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from coirl.atomic import atomic_write_text
 from coirl.config import UserError
-from coirl.experiments.plan import REPORT_KEYS, load_plan, plan_jobs, run_spec
+from coirl.experiments.plan import REPORT_KEYS, final_rows, load_plan, plan_jobs, run_spec
 from coirl.experiments.plots import write_plots
 from coirl.experiments.report import render_markdown
 
@@ -236,6 +238,34 @@ def _finished(out_dir: Path, key: str = "results") -> list[dict]:
     return found
 
 
+def _unnamed(spec: dict | None) -> str:
+    """A run spec without the row's name, as a comparable key (another plan may call the row otherwise)."""
+    spec = dict(spec or {})
+    spec["run"] = {k: v for k, v in (spec.get("run") or {}).items() if k != "name"}
+    return json.dumps(spec, sort_keys=True)
+
+
+def reused(plan: dict, run: dict, seed: int, spec: dict) -> dict | None:
+    """The (run, seed) another plan finished with this spec (the plan's ``reuse``: ``{from: that
+    plan's --out, rows: {this row: that row}}``), renamed to this row and marked ``reused_from``
+    (that folder, row and the commit it trained with); None when that plan has no such seed.
+    UserError when that plan's row was trained with another spec: reusing it would report a
+    configuration this plan does not name."""
+    for entry in plan.get("reuse") or []:
+        old = entry["rows"].get(run["name"])
+        if old is None:
+            continue
+        for r in _finished(Path(entry["from"])):
+            if r.get("name") != old or r.get("seed") != seed:
+                continue
+            if _unnamed(r.get("spec")) != _unnamed(spec):
+                raise UserError(f"reuse: {entry['from']}: row {old!r} seed {seed} was trained with another spec than "
+                                f"this plan's row {run['name']!r} ({r.get('spec')} against {spec}): drop it from reuse.rows")
+            return {**r, "name": run["name"], "spec": spec,
+                    "reused_from": {"from": entry["from"], "name": old, "commit": r.get("commit")}}
+    return None
+
+
 def run_diagnostics(plan: dict, out_dir: Path, extra: list[str], fresh: bool, shard: tuple[int, int] | None,
                     save) -> list[dict]:
     """The plan's diagnostic runs (``ladder.diagnostics``: :func:`coirl.experiments.ladder_report.diagnostic_jobs`):
@@ -310,6 +340,11 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
             print(f"coirl experiments: {run['name']} seed {seed}: finished earlier, kept", flush=True)
             results.append(done[key])
             continue
+        old = reused(plan, run, seed, spec)
+        if old is not None:
+            print(f"coirl experiments: {run['name']} seed {seed}: reused from {old['reused_from']['from']}", flush=True)
+            results.append(old)
+            continue
         if shard and j % shard[1] != shard[0]:
             continue  # another shard's job
         res = _fit_and_test(plan, run, seed, out_dir, extra)
@@ -355,14 +390,34 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     return doc
 
 
-def run_final(plan_path: str, out: str) -> dict[str, Any]:
-    """``--final``: the plan's every finished checkpoint and its sim baselines once on the final
-    world (``final_world``), generated now if missing, after every run and choice of the plan.
+@contextlib.contextmanager
+def _lock(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock on ``path`` (created) for the block: processes take turns."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _final_key(r: dict) -> str:
+    return f"{r['name']}|{r['seed']}"
+
+
+def run_final(plan_path: str, out: str, shard: tuple[int, int] | None = None) -> dict[str, Any]:
+    """``--final``: the plan's finished checkpoints of ``final_world.rows`` (default every run) and
+    its sim baselines once on the final world (``final_world``), generated now if missing, after
+    every run and choice of the plan.
 
     Refused while any (run, seed) of the plan has not finished (a final world read before the
     choices are made would be another development world). Writes each result's ``final_sim``,
     ``final_world_baselines`` and ``final`` (when, which world, whether it existed before this
-    call, the training code) into ``<out>/results.json`` and re-renders the document."""
+    call, the training code) into ``<out>/results.json`` and re-renders the document.
+    ``shard = (I, N)``: drive only every N-th checkpoint from the I-th, into
+    ``final.shard<I>.json``; a last call without ``shard`` collects them, drives what is left and
+    the baselines, and writes the document."""
     plan = load_plan(plan_path)
     fw = plan.get("final_world")
     if not fw:
@@ -375,18 +430,40 @@ def run_final(plan_path: str, out: str) -> dict[str, Any]:
     if not doc.get("complete") or missing:
         raise UserError(f"{path}: --final runs only after every run of the plan has finished; missing {missing[:5]}"
                         + (" (the document is partial: run the plan without --shard first)" if not doc.get("complete") else ""))
-    existed = ensure_world(plan, fw)
+    with _lock(out_dir / "final.lock"):  # shards started together: one generates the world, the others wait
+        existed = ensure_world(plan, fw)
+    record = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "dataroot": fw["dataroot"],
+              "seed": fw.get("seed"), "existed_before": existed, "commit": code_commit(), "machine": machine(),
+              "rows": final_rows(plan)}
     final_plan = {**plan, "test_world": fw}
-    for r in doc["results"]:
-        if not r.get("final_sim"):
-            r["final_sim"] = sim_on_world(final_plan, r["ckpt"], out_dir / "runs" / f"{_slug(r['name'])}-seed{r['seed']}"
-                                          / "sim-final")
+    records = [record]
+    for part in sorted(out_dir.glob("final.shard*.json")):  # what shards drove, and when they began
+        got = json.loads(part.read_text())
+        records.append(got["final"])
+        for r in doc["results"]:
+            if not r.get("final_sim") and _final_key(r) in got["sims"]:
+                r["final_sim"] = got["sims"][_final_key(r)]
+    # the first call's record: the world existed before it unless one of the calls generated it
+    doc["final"] = doc.get("final") or {**min(records, key=lambda x: x["date"]),
+                                        "existed_before": all(x["existed_before"] for x in records)}
+    rows = set(final_rows(plan))
+    jobs = [r for r in doc["results"] if r["name"] in rows]  # a shard's share: fixed, whatever has finished
+    target = out_dir / f"final.shard{shard[0]}.json" if shard else path
+    mine = _read_json(target, {"final": record, "sims": {}}) if shard else None
+    for j, r in enumerate(jobs):
+        if r.get("final_sim") or (shard and (j % shard[1] != shard[0] or _final_key(r) in mine["sims"])):
+            continue
+        sim = sim_on_world(final_plan, r["ckpt"], out_dir / "runs" / f"{_slug(r['name'])}-seed{r['seed']}" / "sim-final")
+        if shard:
+            mine["sims"][_final_key(r)] = sim
+            atomic_write_text(str(target), json.dumps(mine))
+        else:
+            r["final_sim"] = sim
             atomic_write_text(str(path), json.dumps(doc, indent=1))
+    if shard:
+        return doc
     before = doc.get("final_world_baselines") or {}
     doc["final_world_baselines"] = sim_baselines(final_plan, out_dir / "final", before)
-    doc["final"] = doc.get("final") or {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                                        "dataroot": fw["dataroot"], "seed": fw.get("seed"), "existed_before": existed,
-                                        "commit": code_commit(), "machine": machine()}
     atomic_write_text(str(path), json.dumps(doc, indent=1))
     render(out)
     return doc
@@ -432,7 +509,10 @@ def experiments_main(argv: list[str]) -> None:
     if args.final:
         if not args.plan:
             ap.error("--final needs --plan")
-        run_final(args.plan, args.out)
+        run_final(args.plan, args.out, parse_shard(args.shard))
+        if args.shard:
+            print(f"final world, shard {args.shard}: {Path(args.out) / ('final.shard' + args.shard.split('/')[0] + '.json')}")
+            return
         print(f"final world: results in {Path(args.out) / 'results.md'}")
         return
     if args.render_only:

@@ -1,40 +1,37 @@
-# RL on the states the planner reaches (issue 31, item 4): NOT RUN YET (it is ~90 runs; the issue's note
-# says what ran). Run, then drive the final world once every choice is made:
-#   coirl experiments --plan configs/experiments/closed_loop_rl.yaml --out docs/closed_loop_rl [--shard I/N]
-#   coirl experiments --plan configs/experiments/closed_loop_rl.yaml --out docs/closed_loop_rl --final
-# Rows: LAW, CoIRL-AD (H = 1), the combination row (demo_plus.yaml), each switch alone on top of it
-# (multi-step imagination H = 2; the PDM score as the reward), both together, and each combination row's
-# control: the same with model.policy_gradient false (one change: beta and every other value kept).
-# Both perception settings; 5 seeds; the ladder's budget; closed loop on the development world.
-# The privileged rows read the ego's velocities (model.ego_status history): without them privileged LAW
-# did not learn at this budget (docs/ladder/results.md, its added row).
+# RL on the states the planner reaches (issue 31, item 4), in the form this project's 2-core CPU
+# could run in one session (the issue's note says what was cut and why):
+#   coirl experiments --plan configs/experiments/closed_loop_rl.yaml --out docs/closed_loop_rl [--shard I/N] -- --num_threads 1
+#   coirl experiments --plan configs/experiments/closed_loop_rl.yaml --out docs/closed_loop_rl --final [--shard I/N]
+# Rows: LAW, CoIRL-AD (H = 1) and the combination row (demo_plus.yaml), trained by the ladder of
+# issue 30 with the same spec and reused from docs/ladder; the combination with both switches of
+# issue 31 (multi-step imagination H = 2 and the PDM score as the reward) and its control (the same
+# with model.policy_gradient false: one change, beta and every other value kept); both perception
+# settings; 5 seeds; the ladder's budget; closed loop on the development world, then the goal's rows
+# once on the final world.
+# The privileged rows read the ego's velocities (model.ego_status history): without them privileged
+# LAW did not learn at this budget (docs/ladder/results.md, its added row).
 dataroot: data/synth-demo
 preset: demo
 seeds: [0, 1, 2, 3, 4]
 common: [configs/experiments/demo_cpu.yaml, configs/experiments/ladder_budget.yaml]
 test_world: {dataroot: data/synth-dev, seed: 101, split: all, open_loop: false}
-final_world: {dataroot: data/synth-final, seed: 202}
+final_world: {dataroot: data/synth-final, seed: 202,
+              rows: [camera LAW, camera combination H2 pdm, privileged LAW, privileged combination H2 pdm]}
 sim: {scenes: all, agents: log, baselines: [expert, expert_tracked, cv]}
+reuse:
+  - from: docs/ladder
+    rows: {camera LAW: camera LAW, camera CoIRL-AD: camera CoIRL-AD, camera combination: camera combination,
+           privileged LAW: privileged LAW ego status}
 runs:
   - {name: camera LAW, config: configs/law.yaml}
   - {name: camera CoIRL-AD, config: configs/coirl.yaml}
   - {name: camera combination, config: configs/demo_plus.yaml}
-  - {name: camera combination control, config: configs/demo_plus.yaml, args: [--model.policy_gradient, "false"]}
-  - {name: camera combination H2, config: configs/demo_plus.yaml, args: [--model.imagination_horizon, "2"]}
-  - {name: camera combination H2 control, config: configs/demo_plus.yaml,
-     args: [--model.imagination_horizon, "2", --model.policy_gradient, "false"]}
-  - {name: camera combination pdm, config: configs/demo_plus.yaml, args: [--model.reward.kind, pdm]}
-  - {name: camera combination pdm control, config: configs/demo_plus.yaml,
-     args: [--model.reward.kind, pdm, --model.policy_gradient, "false"]}
   - {name: camera combination H2 pdm, config: configs/demo_plus.yaml,
      args: [--model.imagination_horizon, "2", --model.reward.kind, pdm]}
   - {name: camera combination H2 pdm control, config: configs/demo_plus.yaml,
      args: [--model.imagination_horizon, "2", --model.reward.kind, pdm, --model.policy_gradient, "false"]}
-  - {name: privileged LAW, config: configs/law.yaml, args: &priv [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history]}
-  - {name: privileged CoIRL-AD, config: configs/coirl.yaml, args: *priv}
-  - {name: privileged combination, config: configs/demo_plus.yaml, args: *priv}
-  - {name: privileged combination control, config: configs/demo_plus.yaml,
-     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.policy_gradient, "false"]}
+  - {name: privileged LAW, config: configs/law.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history]}
   - {name: privileged combination H2 pdm, config: configs/demo_plus.yaml,
      args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history,
             --model.imagination_horizon, "2", --model.reward.kind, pdm]}
@@ -42,17 +39,23 @@ runs:
      args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history,
             --model.imagination_horizon, "2", --model.reward.kind, pdm, --model.policy_gradient, "false"]}
 ladder:
-  rows: [expert_tracked, camera LAW, camera CoIRL-AD, camera combination, camera combination control,
-         camera combination H2, camera combination H2 control, camera combination pdm, camera combination pdm control,
-         camera combination H2 pdm, camera combination H2 pdm control, privileged LAW, privileged CoIRL-AD,
-         privileged combination, privileged combination control, privileged combination H2 pdm,
+  rows: [expert, expert_tracked, camera LAW, camera CoIRL-AD, camera combination, camera combination H2 pdm,
+         camera combination H2 pdm control, privileged LAW, privileged combination H2 pdm,
          privileged combination H2 pdm control, cv]
-  # named before any run: each RL row against LAW of its perception, and against its own control
+  # named before any run: the RL row with both switches against LAW of its perception and against its control
   comparisons:
     - {label: the combination against LAW (cameras), a: camera combination H2 pdm, b: camera LAW}
     - {label: RL's gradient in the combination with both switches (cameras), a: camera combination H2 pdm, b: camera combination H2 pdm control}
     - {label: the combination against LAW (privileged), a: privileged combination H2 pdm, b: privileged LAW}
     - {label: RL's gradient in the combination with both switches (privileged), a: privileged combination H2 pdm, b: privileged combination H2 pdm control}
-sections: [caveats, ladder, ladder_verdicts, ladder_final, notes, planners, training]
+  # the issue's goal, judged once on the final world (coirl/experiments/goal_report.py)
+  goal:
+    - {label: cameras, candidate: camera combination H2 pdm, law: camera LAW}
+    - {label: privileged, candidate: privileged combination H2 pdm, law: privileged LAW}
+  controls:
+    - {row: camera combination H2 pdm, control: camera combination H2 pdm control}
+    - {row: privileged combination H2 pdm, control: privileged combination H2 pdm control}
+sections: [caveats, ladder, ladder_verdicts, ladder_account, ladder_final, ladder_goal, training]
 caveats:
-  - This plan has not been run; its document does not exist yet.
+  - "Rows of issue 31's item 4 not in this plan (not run): each switch alone on top of the combination (H = 2 only, the PDM reward only), CoIRL-AD and the combination at H = 1 with privileged perception, and the controls of the H = 1 rows."
+  - "Budget: 300 iterations of batch 8 for every row (configs/experiments/ladder_budget.yaml), a quarter of an epoch of the paper's schedule at the demo's size: a closed-loop figure here says what this budget gives, not what the method can reach."

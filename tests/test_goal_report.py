@@ -1,0 +1,110 @@
+"""The closed-loop goal of issue 31 and its account (coirl/experiments/goal_report.py) on
+constructed results, every expected cell typed out."""
+
+from __future__ import annotations
+
+import pytest
+
+from coirl.config import UserError
+from coirl.experiments.report import render_markdown
+
+SCENES = ("s1", "s2")
+
+
+def _scenes(p: float, nc: float = 1.0) -> dict[str, dict]:
+    return {sc: {"pdms": p, "nc": nc, "dac": 1.0, "ep": 0.5, "ttc": 1.0, "comfort": 1.0, "failures": [],
+                 "first_failure": "none", "steered_back": None, "route_offsets_m": [0.0] * 4} for sc in SCENES}
+
+
+def _run(name: str, seed: int, dev: float, final: float, l2: float, drift=None) -> dict:
+    hist = [{"step": k, "reward_mean": 1.0 + k, "wm_chain_error_step1": v, "wm_chain_copy_error": 4.0}
+            for k, v in enumerate(drift or [])]
+    return {"name": name, "seed": seed, "steps": 300, "seconds": 1.0, "ckpt": f"{name}-{seed}.ckpt", "commit": "c1",
+            "test": {"il": {"L2_avg": l2, "Col_avg": 2.0}, "rl": {"L2_avg": l2 + 1, "Col_avg": 3.0}},
+            "sim": {"per_scene": _scenes(dev, nc=0.5 if name == "K" else 1.0)}, "final_sim": {"per_scene": _scenes(final)},
+            "diagnostics": hist}
+
+
+def _doc(final: bool = True) -> dict:
+    results = []
+    for s in range(5):
+        results += [_run("C", s, 0.3, 0.5 + 0.01 * s, 1.0 + 0.01 * s, drift=[1.0, 1.0, 1.0, 2.0 + s]),
+                    _run("C2", s, 0.3, 0.3 + 0.01 * s, 1.2 + 0.01 * s),
+                    _run("K", s, 0.2, 0.2, 1.0, drift=[1.0, 1.0, 1.0, 1.0]),
+                    _run("L", s, 0.1, 0.1 + 0.01 * s, 1.0 + 0.02 * s)]
+    plan = {"dataroot": "d", "seeds": list(range(5)), "runs": [{"name": n} for n in ("C", "C2", "K", "L")],
+            "test_world": {"dataroot": "dev", "seed": 101}, "final_world": {"dataroot": "fin", "seed": 202},
+            "sim": {"baselines": ["expert_tracked"]}, "sections": ["ladder_goal", "ladder_account"],
+            "ladder": {"goal": [{"label": "cameras", "candidate": "C", "law": "L"},
+                                {"label": "weak", "candidate": "C2", "law": "L"}],
+                       "controls": [{"row": "C", "control": "K"}]}}
+    base = {"expert_tracked": {"per_scene": _scenes(0.8)}}
+    doc = {"plan": plan, "plan_file": "p.yaml", "results": results, "test_world_baselines": base,
+           "command": "coirl experiments", "date": "today", "seconds": 1.0, "machine": "m", "longtail": []}
+    if final:
+        doc.update(final_world_baselines=base, final={"dataroot": "fin", "seed": 202, "date": "later",
+                                                      "existed_before": False})
+    return doc
+
+
+def test_goal_is_judged_on_the_final_world_with_its_three_criteria():
+    md = render_markdown(_doc(), [])
+    # C: 0.52 against LAW 0.12, target 0.12 + 0.68 / 2 = 0.46; separated seeds: p = 2/252, Holm over 2
+    assert ("| cameras | C | 0.520 | 0.120 | 0.800 | 0.460 | 59 % | higher by 0.400 | 0.008 | 0.016 | "
+            "1.020 vs 1.040 (+0.032) | met |") in md
+    assert ("| weak | C2 | 0.320 | 0.120 | 0.800 | 0.460 | 29 % | higher by 0.200 | 0.008 | 0.016 | "
+            "1.220 vs 1.040 (+0.032) | not met |") in md
+    assert "- cameras: C scores 0.520 PDMS on the final world against L's 0.120 and the ceiling's 0.800; the goal is met." in md
+    assert ("the goal is not met: it closes 29 % of the gap, not half: 0.140 PDMS short of the target 0.460; its open-loop "
+            "L2 exceeds L's by 0.180 m, more than the seed spread 0.032.") in md
+
+
+def test_before_the_final_world_the_goal_is_not_judged():
+    md = render_markdown(_doc(final=False), [])
+    assert "Not judged: the final world `fin` has not been driven" in md and "| cameras |" not in md
+
+
+def test_account_gives_the_rl_gradients_effect_and_the_drift_per_seed():
+    md = render_markdown(_doc(), [])
+    # C - K per seed: PDMS 0.1, NC 0.5, DAC 0, EP 0, TTC 0; IL L2 0.01 s (0.02 ± 0.016); reward equal
+    assert ("| C | 0.100 ± 0.000 | 0.500 ± 0.000 | 0.000 ± 0.000 | 0.000 ± 0.000 | 0.000 ± 0.000 | 0.020 ± 0.016 | "
+            "0.000 ± 0.000 | 0.020 ± 0.016 | 0.000 ± 0.000 | 0.000 ± 0.000 | n/a | n/a | n/a | n/a |") in md
+    # the last quarter of [1, 1, 1, 2 + s]: 2 + s, mean 4 ± 1.581; K: 1
+    assert "| C | 4.000 ± 0.000 | 4.000 ± 1.581 | n/a | n/a | n/a |" in md
+    assert "| K | 4.000 ± 0.000 | 1.000 ± 0.000 | n/a | n/a | n/a |" in md
+    assert "| C2 |" not in md.split("## How far the world model drifts")[1]  # logged no drift
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"goal": [{"label": "x", "candidate": "Q", "law": "L"}]}, r"ladder.goal\[0\].candidate: 'Q' is not a run"),
+    ({"goal": [{"candidate": "C", "law": "L"}]}, r"ladder.goal\[0\]: needs a label"),
+    ({"goal": [{"label": "x", "candidate": "C", "law": "L", "actor": "rx"}]}, r"ladder.goal\[0\].actor"),
+    ({"goal": [{"label": "x", "candidate": "C", "law": "L", "ceiling": "oracle"}]}, r"ladder.goal\[0\].ceiling"),
+    ({"controls": [{"row": "C", "control": "Z"}]}, r"ladder.controls\[0\].control: 'Z' is not a run"),
+])
+def test_goal_and_control_fields_are_checked(bad, match):
+    from coirl.experiments.goal_report import validate
+
+    with pytest.raises(UserError, match=match):
+        validate("p.yaml", {**_doc()["plan"], "ladder": bad})
+
+
+def test_the_closed_loop_rl_plan_loads_and_every_reused_row_matches_the_ladder():
+    """configs/experiments/closed_loop_rl.yaml: its reused rows are found in docs/ladder's results
+    with this plan's spec (the runner would refuse otherwise), for every seed."""
+    from coirl.experiments.plan import load_plan, run_spec
+    from coirl.experiments.runner import reused
+    from tests.conftest import REPO
+
+    plan = load_plan(str(REPO / "configs/experiments/closed_loop_rl.yaml"))
+    plan["reuse"] = [{**e, "from": str(REPO / e["from"])} for e in plan["reuse"]]
+    got = {}
+    for run in plan["runs"]:
+        for seed in plan["seeds"]:
+            r = reused(plan, run, seed, run_spec(plan, run, seed, ["--num_threads", "1"]))
+            if r is not None:
+                got.setdefault(run["name"], []).append(r["reused_from"]["name"])
+    assert got == {"camera LAW": ["camera LAW"] * 5, "camera CoIRL-AD": ["camera CoIRL-AD"] * 5,
+                   "camera combination": ["camera combination"] * 5,
+                   "privileged LAW": ["privileged LAW ego status"] * 5}
+    assert {g["label"] for g in plan["ladder"]["goal"]} == {"cameras", "privileged"}
