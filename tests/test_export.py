@@ -73,14 +73,17 @@ def test_onnx_planner_is_one_file_that_matches_the_eager_module_in_onnxruntime(t
 def test_onnx_planner_over_the_inline_limit_names_its_data_after_the_final_file(tmp_path, monkeypatch):
     """A planner whose weights do not fit in one protobuf (here: the limit set to 0 bytes) keeps
     them in ``<out>.data``, named in the model under that final name (not the temporary one of the
-    atomic write): the pair loads in onnxruntime after moving to another folder together."""
+    atomic write): the pair loads in onnxruntime after moving to another folder together. The
+    plain tiny planner (no past frames): this is about the files, and its export takes a third
+    of the demo shape's."""
     import onnx
 
     import coirl.export
 
     ort = _onnxruntime()
     monkeypatch.setattr(coirl.export, "ONNX_INLINE_BYTES", 0)
-    m = tiny_module(**DEMO_LIKE).eval()
+    m = tiny_module().eval()
+    assert DeployedPlanner(m.planner).inputs == ["img", "lidar2img", "cmd"]
     path = export_planner(DeployedPlanner(m.planner), (96, 56), tmp_path / "planner.onnx", fmt="onnx")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["planner.onnx", "planner.onnx.data"]
     model = onnx.load(str(path), load_external_data=False)
@@ -91,10 +94,10 @@ def test_onnx_planner_over_the_inline_limit_names_its_data_after_the_final_file(
     for name in ("planner.onnx", "planner.onnx.data"):
         (tmp_path / name).rename(moved / name)
     session = ort.InferenceSession(str(moved / "planner.onnx"), providers=["CPUExecutionProvider"])
-    b = make_batch(B=2, H=56, W=96, past=1, seed=2)
+    b = make_batch(B=2, H=56, W=96, seed=2)
     with torch.no_grad():
         ref = m(b)
-    feed = {"img": b["img"], "img_past": b["img_past"], "lidar2img": b["lidar2img"], "cmd": b["ego_fut_cmd"]}
+    feed = {"img": b["img"], "lidar2img": b["lidar2img"], "cmd": b["ego_fut_cmd"]}
     (out,) = session.run(None, {k: v.numpy() for k, v in feed.items()})
     assert out.shape == (2, 6, 2) and abs(out - ref.numpy()).max() < 1e-4 and abs(ref).max().item() > 1e-3
 
