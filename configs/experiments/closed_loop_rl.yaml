@@ -58,4 +58,4 @@ ladder:
 sections: [caveats, ladder, ladder_verdicts, ladder_account, ladder_final, ladder_goal, training]
 caveats:
   - "Rows of issue 31's item 4 not in this plan (not run): each switch alone on top of the combination (H = 2 only, the PDM reward only), CoIRL-AD and the combination at H = 1 with privileged perception, and the controls of the H = 1 rows."
-  - "Budget: 300 iterations of batch 8 for every row (configs/experiments/ladder_budget.yaml), a quarter of an epoch of the paper's schedule at the demo's size: a closed-loop figure here says what this budget gives, not what the method can reach."
+  - "Budget: 300 iterations of batch 8 for every row (configs/experiments/ladder_budget.yaml: half the demo's, about 2.2 epochs of the demo world's 137 iterations): a closed-loop figure here says what this budget gives, not what the method can reach."
