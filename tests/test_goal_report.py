@@ -17,8 +17,8 @@ def _scenes(p: float, nc: float = 1.0) -> dict[str, dict]:
 
 
 def _run(name: str, seed: int, dev: float, final: float, l2: float, drift=None) -> dict:
-    hist = [{"step": k, "reward_mean": 1.0 + k, "wm_chain_error_step1": v, "wm_chain_copy_error": 4.0}
-            for k, v in enumerate(drift or [])]
+    hist = [{"step": k, "reward_mean": 1.0 + k, "wm_chain_error_step1": v, "wm_chain_copy_error": 4.0,
+             "wm_chain_gap_step2": 0.5 if name == "C" else 0.25} for k, v in enumerate(drift or [])]
     return {"name": name, "seed": seed, "steps": 300, "seconds": 1.0, "ckpt": f"{name}-{seed}.ckpt", "commit": "c1",
             "test": {"il": {"L2_avg": l2, "Col_avg": 2.0}, "rl": {"L2_avg": l2 + 1, "Col_avg": 3.0}},
             "sim": {"per_scene": _scenes(dev, nc=0.5 if name == "K" else 1.0)}, "final_sim": {"per_scene": _scenes(final)},
@@ -69,9 +69,9 @@ def test_account_gives_the_rl_gradients_effect_and_the_drift_per_seed():
     # C - K per seed: PDMS 0.1, NC 0.5, DAC 0, EP 0, TTC 0; IL L2 0.01 s (0.02 ± 0.016); reward equal
     assert ("| C | 0.100 ± 0.000 | 0.500 ± 0.000 | 0.000 ± 0.000 | 0.000 ± 0.000 | 0.000 ± 0.000 | 0.020 ± 0.016 | "
             "0.000 ± 0.000 | 0.020 ± 0.016 | 0.000 ± 0.000 | 0.000 ± 0.000 | n/a | n/a | n/a | n/a |") in md
-    # the last quarter of [1, 1, 1, 2 + s]: 2 + s, mean 4 ± 1.581; K: 1
-    assert "| C | 4.000 ± 0.000 | 4.000 ± 1.581 | n/a | n/a | n/a |" in md
-    assert "| K | 4.000 ± 0.000 | 1.000 ± 0.000 | n/a | n/a | n/a |" in md
+    # the last quarter of [1, 1, 1, 2 + s]: 2 + s, mean 4 ± 1.6; K: 1; copy 4; gap 2: 0.5 (C: 0.5 / (2 + s), mean 0.145) and 0.25 (K)
+    assert "| C | 4 ± 0 | 4 ± 1.6 | 0.5 ± 0 | n/a | n/a | 1 ± 0.4 | 0.145 ± 0.067 |" in md
+    assert "| K | 4 ± 0 | 1 ± 0 | 0.25 ± 0 | n/a | n/a | 0.25 ± 0 | 0.25 ± 0 |" in md
     assert "| C2 |" not in md.split("## How far the world model drifts")[1]  # logged no drift
 
 

@@ -147,6 +147,15 @@ def goal_section(doc: dict, ctx: dict) -> list[str]:
                     "open-loop L2 (m)", "verdict"], rows), "", *said, ""]
 
 
+def sig(values: list[float]) -> str:
+    """``mean ± std`` to 3 significant digits (latent errors span orders of magnitude); ``n/a`` for none."""
+    if not values:
+        return "n/a"
+    if len(values) == 1:
+        return f"{values[0]:.3g}"
+    return f"{statistics.mean(values):.3g} ± {statistics.stdev(values):.2g}"
+
+
 def _by_seed(doc: dict, name: str, get) -> dict[int, float]:
     out = {}
     for r in runs_of(doc["results"], name):
@@ -193,15 +202,21 @@ def account_section(doc: dict, ctx: dict) -> list[str]:
                   *table(["row", *(lab for lab, _ in _getters())], body), ""]
     drift = []
     for name in dict.fromkeys(r["name"] for r in doc["results"]):
-        vals = [agg(list(_by_seed(doc, name, (lambda k: lambda r: _late(r.get("diagnostics") or [], k))(k)).values()))
-                for k, _ in DRIFT]
-        if any(v != "n/a" for v in vals[1:]):
-            drift.append([label(name), *vals])
+        per = {k: _by_seed(doc, name, (lambda k: lambda r: _late(r.get("diagnostics") or [], k))(k)) for k, _ in DRIFT}
+        if not any(per[k] for k, _ in DRIFT[2:]):
+            continue  # H = 1: no chain to drift along
+        step1, copy = per["wm_chain_error_step1"], per["wm_chain_copy_error"]
+        ratio = [step1[s] / copy[s] for s in sorted(set(step1) & set(copy)) if copy[s] > 0]
+        gaps = [per["wm_chain_gap_step2"][s] / step1[s] for s in sorted(set(step1) & set(per["wm_chain_gap_step2"]))
+                if step1[s] > 0]
+        drift.append([label(name), *(sig(list(per[k].values())) for k, _ in DRIFT), sig(ratio), sig(gaps)])
     if drift:
         lines += ["## How far the world model drifts", "",
                   "Mean squared error in the latent, over the last quarter of training (mean ± std over seeds), on the "
                   "IL actor's imagined chains (coirl/rl/instruments.py::world_model_drift): *step 1*, the prediction "
                   "of the real next frame; *gap, step k*, how far imagining from an imagined state lies from imagining "
-                  "from the real one after k - 1 further steps; the copy predictor (the last frame as the next) for scale.",
-                  "", *table(["row", *(lab for _, lab in DRIFT)], drift), ""]
+                  "from the real one after k - 1 further steps; the copy predictor (the last frame as the next) for "
+                  "scale. *Step 1 / copy*: below 1, the world model predicts the next frame better than copying the "
+                  "last; *gap 2 / step 1*: the second step's gap as a share of the first step's error (per seed).", "",
+                  *table(["row", *(lab for _, lab in DRIFT), "step 1 / copy", "gap 2 / step 1"], drift), ""]
     return lines
