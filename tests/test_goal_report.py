@@ -108,3 +108,19 @@ def test_the_closed_loop_rl_plan_loads_and_every_reused_row_matches_the_ladder()
                    "camera combination": ["camera combination"] * 5,
                    "privileged LAW": ["privileged LAW ego status"] * 5}
     assert {g["label"] for g in plan["ladder"]["goal"]} == {"cameras", "privileged"}
+
+
+def test_header_names_each_reused_row_and_the_worlds_statement_names_only_what_ran():
+    from coirl.experiments.ladder_report import worlds_statement
+
+    doc = _doc()
+    for r in doc["results"]:
+        if r["name"] == "L":
+            r["reused_from"] = {"from": "docs/ladder", "name": "LAW", "commit": "c0"}
+            r["commit"] = "c0" if r["seed"] < 3 else "c9"
+    md = render_markdown(doc, [])
+    assert ("- L: reused from `docs/ladder` (its row `LAW`, trained with commit c0, c9): not trained again by this plan.\n\n"
+            in md) and md.count("reused from") == 1
+    assert "gave every figure of the ladder and its verdicts;" in worlds_statement(doc)
+    doc["diagnostics"] = [{"row": "C"}]
+    assert "gave every figure of the ladder, its verdicts and the diagnostics;" in worlds_statement(doc)

@@ -172,8 +172,10 @@ def worlds_statement(doc: dict) -> str:
     """Which world gave which figures: the development world always; the final world's state."""
     plan = doc["plan"]
     tw, fw, final = plan.get("test_world") or {}, plan.get("final_world"), doc.get("final")
-    out = (f"The development world `{tw.get('dataroot')}` (seed {tw.get('seed')}) gave every figure of the ladder, "
-           "its verdicts and the diagnostics; it is the world a plan's choices may read.")
+    what = "every figure of the ladder, its verdicts and the diagnostics" if doc.get("diagnostics") else \
+        "every figure of the ladder and its verdicts"
+    out = (f"The development world `{tw.get('dataroot')}` (seed {tw.get('seed')}) gave {what}; it is the world a "
+           "plan's choices may read.")
     if not fw:
         return out + " The plan names no final world."
     if not final:

@@ -256,7 +256,7 @@ def header(doc: dict) -> list[str]:
         if r.get("reused_from"):
             reused.setdefault((r["name"], r["reused_from"]["from"], r["reused_from"]["name"]), set()).add(r.get("commit"))
     lines += [f"- {name}: reused from `{src}` (its row `{old}`, trained with commit {', '.join(sorted(map(str, c)))}): "
-              "not trained again by this plan." for (name, src, old), c in reused.items()]
+              "not trained again by this plan." for (name, src, old), c in reused.items()] + ([""] if reused else [])
     return lines + [f"- {r['name']}: {r['note']}" for r in results if "note" in r]
 
 
