@@ -31,12 +31,17 @@ def _doc(final: bool = True) -> dict:
         results += [_run("C", s, 0.3, 0.5 + 0.01 * s, 1.0 + 0.01 * s, drift=[1.0, 1.0, 1.0, 2.0 + s]),
                     _run("C2", s, 0.3, 0.3 + 0.01 * s, 1.2 + 0.01 * s),
                     _run("K", s, 0.2, 0.2, 1.0, drift=[1.0, 1.0, 1.0, 1.0]),
-                    _run("L", s, 0.1, 0.1 + 0.01 * s, 1.0 + 0.02 * s)]
-    plan = {"dataroot": "d", "seeds": list(range(5)), "runs": [{"name": n} for n in ("C", "C2", "K", "L")],
+                    _run("L", s, 0.1, 0.1 + 0.01 * s, 1.0 + 0.02 * s),
+                    # C3 fails only the half gap; C4 only the test (above the target on average, seeds all over)
+                    _run("C3", s, 0.3, 0.3 + 0.01 * s, 1.0 + 0.01 * s),
+                    _run("C4", s, 0.3, (0.9, 0.05, 0.9, 0.05, 0.9)[s], 1.0 + 0.01 * s)]
+    plan = {"dataroot": "d", "seeds": list(range(5)), "runs": [{"name": n} for n in ("C", "C2", "C3", "C4", "K", "L")],
             "test_world": {"dataroot": "dev", "seed": 101}, "final_world": {"dataroot": "fin", "seed": 202},
             "sim": {"baselines": ["expert_tracked"]}, "sections": ["ladder_goal", "ladder_account"],
             "ladder": {"goal": [{"label": "cameras", "candidate": "C", "law": "L"},
-                                {"label": "weak", "candidate": "C2", "law": "L"}],
+                                {"label": "weak", "candidate": "C2", "law": "L"},
+                                {"label": "short", "candidate": "C3", "law": "L"},
+                                {"label": "noisy", "candidate": "C4", "law": "L"}],
                        "controls": [{"row": "C", "control": "K"}]}}
     base = {"expert_tracked": {"per_scene": _scenes(0.8)}}
     doc = {"plan": plan, "plan_file": "p.yaml", "results": results, "test_world_baselines": base,
@@ -49,11 +54,18 @@ def _doc(final: bool = True) -> dict:
 
 def test_goal_is_judged_on_the_final_world_with_its_three_criteria():
     md = render_markdown(_doc(), [])
-    # C: 0.52 against LAW 0.12, target 0.12 + 0.68 / 2 = 0.46; separated seeds: p = 2/252, Holm over 2
-    assert ("| cameras | C | 0.520 | 0.120 | 0.800 | 0.460 | 59 % | higher by 0.400 | 0.008 | 0.016 | "
+    # C: 0.52 against LAW 0.12, target 0.12 + 0.68 / 2 = 0.46; separated seeds: p = 2/252, Holm over 4
+    # (C, C2, C3 at 2/252 and C4's larger p: 4 x 2/252 = 0.032 for the three)
+    assert ("| cameras | C | 0.520 | 0.120 | 0.800 | 0.460 | 59 % | higher by 0.400 | 0.008 | 0.032 | "
             "1.020 vs 1.040 (+0.032) | met |") in md
-    assert ("| weak | C2 | 0.320 | 0.120 | 0.800 | 0.460 | 29 % | higher by 0.200 | 0.008 | 0.016 | "
+    assert ("| weak | C2 | 0.320 | 0.120 | 0.800 | 0.460 | 29 % | higher by 0.200 | 0.008 | 0.032 | "
             "1.220 vs 1.040 (+0.032) | not met |") in md
+    assert ("| short | C3 | 0.320 | 0.120 | 0.800 | 0.460 | 29 % | higher by 0.200 | 0.008 | 0.032 | "
+            "1.020 vs 1.040 (+0.032) | not met |") in md
+    assert "- short: C3 scores 0.320 PDMS" in md and "not met: it closes 29 % of the gap, not half: 0.140 PDMS short" in md
+    noisy = next(line for line in md.splitlines() if line.startswith("| noisy |"))
+    assert "| C4 | 0.560 | 0.120 | 0.800 | 0.460 | 65 % | higher by 0.440 |" in noisy and noisy.endswith("| not met |")
+    assert "- noisy: C4 scores 0.560 PDMS" in md and "the goal is not met: it does not beat L after the correction" in md
     assert "- cameras: C scores 0.520 PDMS on the final world against L's 0.120 and the ceiling's 0.800; the goal is met." in md
     assert ("the goal is not met: it closes 29 % of the gap, not half: 0.140 PDMS short of the target 0.460; its open-loop "
             "L2 exceeds L's by 0.180 m, more than the seed spread 0.032.") in md
