@@ -174,10 +174,16 @@ def _late(history: list[dict], key: str) -> float | None:
     return statistics.mean(vals[len(vals) * 3 // 4:]) if vals else None
 
 
+def _instrument(key: str):
+    """A result -> its instrument ``key`` late in training (:func:`_late`)."""
+    return lambda r: _late(r.get("diagnostics") or [], key)
+
+
 def _getters() -> list[tuple[str, object]]:
+    """(column label, result -> value) of the account's table: closed loop, open loop, instruments."""
     get = [(lab, (lambda k: lambda r: statistics.mean(seed_means([r["sim"]["per_scene"]], k)))(k)) for k, lab in CLOSED]
     get += [(lab, (lambda a, k: lambda r: r["test"][a][k])(a, k)) for a, k, lab in OPEN]
-    get += [(lab, (lambda k: lambda r: _late(r.get("diagnostics") or [], k))(k)) for k, lab in INSTRUMENTS]
+    get += [(lab, _instrument(k)) for k, lab in INSTRUMENTS]
     return get
 
 
@@ -186,10 +192,10 @@ def account_section(doc: dict, ctx: dict) -> list[str]:
     ``## How far the world model drifts`` (every row that logged ``wm_chain_*``)."""
     spec = _spec(doc["plan"])
     lines: list[str] = []
-    body = []
+    body, getters = [], _getters()
     for c in spec.get("controls") or []:
         cells_ = []
-        for _, get in _getters():
+        for _, get in getters:
             a, b = _by_seed(doc, c["row"], get), _by_seed(doc, c["control"], get)
             cells_.append(agg([a[s] - b[s] for s in sorted(set(a) & set(b))]))
         body.append([label(c["row"]), *cells_])
@@ -199,10 +205,10 @@ def account_section(doc: dict, ctx: dict) -> list[str]:
                   "term weighted 0, everything else kept), per training seed, mean ± std over the seeds both have; "
                   "closed loop on the development world, open loop on the training world's test table, instruments "
                   "averaged over the last quarter of training. Descriptive: no test, not in the document's family.", "",
-                  *table(["row", *(lab for lab, _ in _getters())], body), ""]
+                  *table(["row", *(lab for lab, _ in getters)], body), ""]
     drift = []
     for name in dict.fromkeys(r["name"] for r in doc["results"]):
-        per = {k: _by_seed(doc, name, (lambda k: lambda r: _late(r.get("diagnostics") or [], k))(k)) for k, _ in DRIFT}
+        per = {k: _by_seed(doc, name, _instrument(k)) for k, _ in DRIFT}
         if not any(per[k] for k, _ in DRIFT[2:]):
             continue  # H = 1: no chain to drift along
         step1, copy = per["wm_chain_error_step1"], per["wm_chain_copy_error"]

@@ -245,17 +245,24 @@ def _unnamed(spec: dict | None) -> str:
     return json.dumps(spec, sort_keys=True)
 
 
-def reused(plan: dict, run: dict, seed: int, spec: dict) -> dict | None:
+def _reusable(plan: dict) -> dict[str, list[dict]]:
+    """The finished results of every plan the ``reuse`` entries name, by folder."""
+    return {e["from"]: _finished(Path(e["from"])) for e in plan.get("reuse") or []}
+
+
+def reused(plan: dict, run: dict, seed: int, spec: dict, finished: dict[str, list[dict]] | None = None) -> dict | None:
     """The (run, seed) another plan finished with this spec (the plan's ``reuse``: ``{from: that
     plan's --out, rows: {this row: that row}}``), renamed to this row and marked ``reused_from``
     (that folder, row and the commit it trained with); None when that plan has no such seed.
     UserError when that plan's row was trained with another spec: reusing it would report a
-    configuration this plan does not name."""
+    configuration this plan does not name. ``finished``: each ``from`` folder's results, read
+    once by the caller (:func:`_reusable`); read here when None."""
+    finished = finished if finished is not None else _reusable(plan)
     for entry in plan.get("reuse") or []:
         old = entry["rows"].get(run["name"])
         if old is None:
             continue
-        for r in _finished(Path(entry["from"])):
+        for r in finished[entry["from"]]:
             if r.get("name") != old or r.get("seed") != seed:
                 continue
             if _unnamed(r.get("spec")) != _unnamed(spec):
@@ -331,6 +338,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     t0 = time.time()
     done = {json.dumps(r.get("spec"), sort_keys=True): r for r in ([] if fresh else _finished(out_dir))}
     results: list[dict] = []
+    others = _reusable(plan)  # read once, not per (run, seed)
     target = out_dir / (f"results.shard{shard[0]}.json" if shard else "results.json")
     jobs = plan_jobs(plan)
     for j, (seed, run) in enumerate(jobs):
@@ -340,7 +348,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
             print(f"coirl experiments: {run['name']} seed {seed}: finished earlier, kept", flush=True)
             results.append(done[key])
             continue
-        old = reused(plan, run, seed, spec)
+        old = reused(plan, run, seed, spec, others)
         if old is not None:
             print(f"coirl experiments: {run['name']} seed {seed}: reused from {old['reused_from']['from']}", flush=True)
             results.append(old)
