@@ -27,8 +27,15 @@ REFERENCE = Path(__file__).resolve().parent / "reference" / "one_step.json"
 #   (issue 29: train/loss 3.2723708 on a 2-core AMD EPYC against 3.2724040 written on an Intel
 #   Xeon with AVX-512); 0 on this project's AMD EPYC (AVX-512) with ATEN_CPU_CAPABILITY avx2 or
 #   default and MKL/oneDNN capped at SSE4 (every loss bit-identical to the Intel file). A changed
-#   equation moves a loss far more (tests/test_fingerprint_tolerance.py: one-line changes to a
-#   loss fail it).
+#   equation moves a loss far more (the sign of the actor's loss, tests/test_mutations.py, flips it).
+# - The RL actor's loss (train/loss_act): relative 1e-2 (LOSS_TOLERANCE). It is -mean(A * log p) with
+#   group z-scored advantages, whose terms sum to about zero, so it is a small difference of large
+#   terms and carries their float drift multiplied by mean |A log p| / |mean A log p|. Measured on a
+#   2-core AMD EPYC with AVX2 but no AVX-512 (2026-12-22, torch 2.14.1): demo.yaml 0.0444775 against
+#   the file's 0.0444653 (2.7e-4), coirl.yaml 0.3268865 against 0.3269217 (1.1e-4), and 0.044431 to
+#   0.044501 (up to 8.1e-4) under ATEN_CPU_CAPABILITY=default, MKL_CBWR=COMPATIBLE or
+#   ONEDNN_MAX_CPU_ISA=SSE41, while every other loss stayed within 1e-4. The actor's gradient is
+#   still checked to a sign flip by the parameter sums below.
 # - Parameter sums after the step (sum, sum of squares, sum of |x|; the count exactly): within
 #   FLIP_TOLERANCE x 4 lr absolute (lr: the config's model.lr), plus 1e-7 relative for rounding.
 #   Adam's first step moves each weight by lr x sign(gradient) (bias-corrected m / sqrt(v) = +-1),
@@ -40,6 +47,7 @@ REFERENCE = Path(__file__).resolve().parent / "reference" / "one_step.json"
 EXACT = os.environ.get("COIRL_EXACT_REFERENCE", "") not in ("", "0")
 TOLERANCE = {"losses": 0.0 if EXACT else 1e-4, "params": 0.0 if EXACT else 1e-7}
 FLIP_TOLERANCE = 0 if EXACT else 10  # sign flips of Adam's first step allowed across machines
+LOSS_TOLERANCE = {} if EXACT else {"train/loss_act": 1e-2}  # per-loss overrides of TOLERANCE["losses"]
 
 
 def fingerprint(cli) -> dict:
@@ -59,16 +67,16 @@ def load_reference() -> dict:
 
 
 def compare(got: dict, want: dict, lr: float = 0.0) -> list[str]:
-    """Differences of two fingerprints beyond :data:`TOLERANCE` (and, for parameter sums,
-    :data:`FLIP_TOLERANCE` sign flips of a first Adam step of learning rate ``lr``); empty when
-    they agree."""
+    """Differences of two fingerprints beyond :data:`TOLERANCE` (:data:`LOSS_TOLERANCE` for the
+    losses it names; for parameter sums, :data:`FLIP_TOLERANCE` sign flips of a first Adam step of
+    learning rate ``lr``); empty when they agree."""
     out = []
     if set(got["losses"]) != set(want["losses"]):
         out.append(f"loss keys {sorted(got['losses'])} != {sorted(want['losses'])}")
     for group in ("losses", "params"):
-        rtol = TOLERANCE[group]
-        atol = FLIP_TOLERANCE * 4 * lr if group == "params" else rtol * 1e-3
         for k, w in want[group].items():
+            rtol = LOSS_TOLERANCE.get(k, TOLERANCE[group]) if group == "losses" else TOLERANCE[group]
+            atol = FLIP_TOLERANCE * 4 * lr if group == "params" else rtol * 1e-3
             g = got[group].get(k)
             exact = rtol == 0 or k == "count"
             if g is None or not (g == w if exact else math.isclose(g, w, rel_tol=rtol, abs_tol=atol)):

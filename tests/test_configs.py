@@ -212,3 +212,25 @@ def test_config_runs_one_step(config, tiny_world, tmp_path, capsys):
     want = load_reference().get(config)
     assert want is not None, f"{config}: no reference step in tests/reference/one_step.json"
     assert compare(got, want, lr=float(cli.model.hparams.lr)) == []
+
+
+def test_fingerprint_tolerance_is_per_loss_and_counts_adam_sign_flips():
+    """The one-step comparison's tolerances, on constructed fingerprints: 1e-4 relative for a loss,
+    1e-2 for the RL actor's (a difference of z-score-weighted terms: tests/step_fingerprint.py), and
+    10 sign flips of Adam's first step (4 lr each) for a parameter sum; the count exactly."""
+    from tests.step_fingerprint import EXACT, compare
+
+    if EXACT:
+        pytest.skip("COIRL_EXACT_REFERENCE=1 compares to the bit")
+    want = {"losses": {"train/loss": 2.0, "train/loss_act": 0.04}, "params": {"count": 10, "sum": 1.0}}
+
+    def got(loss=2.0, act=0.04, count=10, total=1.0):
+        return {"losses": {"train/loss": loss, "train/loss_act": act}, "params": {"count": count, "sum": total}}
+
+    lr = 1e-3
+    assert compare(got(loss=2.0 * (1 + 9e-5), act=0.04 * (1 + 9e-3), total=1.0 + 39 * lr), want, lr) == []
+    assert [d.split(":")[0] for d in compare(got(loss=2.0 * (1 + 2e-4)), want, lr)] == ["losses.train/loss"]
+    assert [d.split(":")[0] for d in compare(got(act=0.04 * (1 + 2e-2)), want, lr)] == ["losses.train/loss_act"]
+    assert [d.split(":")[0] for d in compare(got(act=-0.04), want, lr)] == ["losses.train/loss_act"]
+    assert [d.split(":")[0] for d in compare(got(total=1.0 + 41 * lr), want, lr)] == ["params.sum"]
+    assert [d.split(":")[0] for d in compare(got(count=11), want, lr)] == ["params.count"]
