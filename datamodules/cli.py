@@ -13,7 +13,7 @@ def parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("synth", help="write a synthetic world in the nuScenes format")
     s.add_argument("--out", required=True)
-    s.add_argument("--preset", default="demo", choices=["demo", "bench"])
+    s.add_argument("--preset", default="demo", choices=["demo", "demo_recovery", "bench"])
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--scenes", type=int, default=None)
     s.add_argument("--image-size", default=None, help="WxH, e.g. 400x224")

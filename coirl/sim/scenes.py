@@ -145,7 +145,8 @@ def open_world(dataroot: str | Path, version: str = "v1.0-synth") -> SimWorld:
         splits = json.loads((d / "splits.json").read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise DataError(f"{d}: cannot read scene.json / splits.json ({err})") from None
-    kfs = {int(s["nbr_samples"]) for s in scenes_tab}
+    clips = {c["name"] for c in (meta.get("recovery") or {}).get("clips", [])}  # recovery clips: not re-created
+    kfs = {int(s["nbr_samples"]) for s in scenes_tab if s["name"] not in clips}
     if len(kfs) != 1:
         raise DataError(f"{d}: scenes of different lengths {sorted(kfs)}: not one synthetic world")
     calib = read_calibration(root, version)
@@ -173,8 +174,8 @@ def select_scenes(world: SimWorld, which: str) -> list[str]:
     which = which.strip()
     if which == "all":
         return world.scene_names
-    if which in world.splits:
-        return list(world.splits[which])
+    if which in world.splits:  # a train split's recovery clips are not scenes the loop can re-create
+        return [n for n in world.splits[which] if n in world.plans]
     names = [n for n in which.replace(",", " ").split() if n]
     unknown = [n for n in names if n not in world.plans]
     if unknown or not names:

@@ -6,6 +6,8 @@ simulation with the expert (:mod:`traffic`, :mod:`expert`) -> verification ->
 keyframe annotations + camera JPEGs + LIDAR_TOP placeholders.  Scenes run in
 a process pool; the main process writes the nuScenes tables, map expansions
 and splits, all into a temporary dataroot renamed onto ``out`` at the end.
+A preset with a ``recovery`` entry also writes recovery clips of its train
+scenes (:mod:`coirl.datamodules.synth.recovery`), after all scenes.
 """
 
 from __future__ import annotations
@@ -60,6 +62,12 @@ PRESETS: dict[str, dict] = {
     "bench": {"scenes": 280, "keyframes": 28, "image_size": (400, 224), "val_fraction": 0.25,
               "event_rates": {"ped_step_out": 0.12, "cut_in": 0.12, "hard_brake": 0.12, "stalled": 0.08}},
 }
+# The demo world with recovery clips (issue 31 item 3, :mod:`coirl.datamodules.synth.recovery`): its
+# scenes, splits and val / test keyframes are the demo world's, bit for bit; each train scene adds 3
+# clips of 9 keyframes that start 0.3-1.2 m and 0-6 degrees off the expert's pose and drive back.
+PRESETS["demo_recovery"] = {**PRESETS["demo"], "recovery": {"clips_per_scene": 3, "keyframes": 9,
+                                                            "lateral_m": (0.3, 1.2), "yaw_deg": (0.0, 6.0),
+                                                            "first_keyframe": 2, "attempts": 4}}
 
 
 @dataclass
@@ -516,10 +524,70 @@ def visibility_fractions(t: int, lidar, agents: list[Traj], idx: list[int]) -> n
     return 1.0 - blocked.mean(1)
 
 
-def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
+def keyframe_record(root: FsPath, name: str, ts: int, t: int, pose: tuple[float, float, float], agents: list[Traj],
+                    movers: list[Mover], sr) -> dict:
+    """Render and write one keyframe of scene ``name`` at timestamp ``ts`` (simulation step ``t``), the
+    ego's rear axle at ``pose (x, y, yaw)``: the six camera JPEGs, the LIDAR_TOP placeholder and the
+    annotations of the agents present within :data:`ANNOTATION_RANGE`. Returns the frame's record
+    (ego pose, file names, annotations) for the tables."""
+    ox, oy, yaw = (float(v) for v in pose)
+    lidar = lidar_xy(ox, oy, yaw)
+    anns = []
+    present = [i for i, a in enumerate(agents) if a.present[t]]
+    boxes = frame_boxes(((i, agents[i].x[t], agents[i].y[t], agents[i].yaw[t], agents[i].size) for i in present),
+                        sr.colours, lidar)
+    fracs = dict(zip(present, visibility_fractions(t, lidar, agents, present)))
+    for i in present:
+        m, a = movers[i], agents[i]
+        ax, ay = float(a.x[t]), float(a.y[t])
+        d = math.hypot(ax - lidar[0], ay - lidar[1])
+        if d > ANNOTATION_RANGE:
+            continue
+        f = float(fracs[i])
+        L, Wd, H = a.size
+        n_lidar = 0 if (f == 0.0 or d > 50.0) else int(f * 2500 * (L * H + Wd * H) / 2 / max(d, 2.0) ** 2) + 1
+        is_veh = m.category.startswith("vehicle")
+        n_radar = int(min(6, 120 / max(d, 1.0))) if (is_veh and f > 0 and d <= 50) else 0
+        vis = "4" if f == 1.0 and d < 40 else "3" if f >= 0.66 else "2" if f >= 0.33 else "1"
+        moving = a.v[t] > 0.3
+        if m.category.startswith("human"):
+            attr = "pedestrian.moving" if moving else "pedestrian.standing"
+        elif m.category == "vehicle.bicycle":
+            attr = "cycle.with_rider"
+        elif m.category.startswith("vehicle"):
+            attr = "vehicle.moving" if moving else "vehicle.parked" if m.parked else "vehicle.stopped"
+        else:
+            attr = None
+        anns.append({"agent": i, "category": m.category, "translation": [ax, ay, H / 2],
+                     "size": [Wd, L, H], "rotation": _quat_yaw(float(a.yaw[t])), "visibility": vis,
+                     "num_lidar_pts": n_lidar, "num_radar_pts": n_radar, "attribute": attr})
+    imgs = sr.renderer.render(sr.raster, (ox, oy), yaw, boxes)
+    files = {}
+    for ch in CAMERA_CHANNELS:
+        fn = f"samples/{ch}/{name}__{ch}__{ts}.jpg"
+        p = root / fn
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+            raise OSError(f"cv2.imwrite failed for {p}")
+        files[ch] = fn
+    fn = f"samples/{LIDAR_CHANNEL}/{name}__{LIDAR_CHANNEL}__{ts}.pcd.bin"
+    p = root / fn
+    p.parent.mkdir(parents=True, exist_ok=True)
+    seen = [an for an in anns if an["num_lidar_pts"] > 0]  # one placeholder point per annotation with points
+    xy = global_to_lidar([an["translation"][:2] for an in seen], (ox, oy, yaw))
+    pts = [[x, y, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0] for (x, y), an in zip(xy, seen)]
+    np.asarray(pts, np.float32).reshape(-1, 5).tofile(p)
+    files[LIDAR_CHANNEL] = fn
+    return {"timestamp": ts, "ego_translation": [ox, oy, 0.0], "ego_rotation": _quat_yaw(yaw), "files": files,
+            "anns": anns}
+
+
+def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5, recovery=None) -> dict:
     """Simulate, verify (re-drawing up to ``max_attempts`` times), render and write one scene's files.
 
-    Returns a picklable record: ego poses, annotations per keyframe, file names, map layers.
+    Returns a picklable record: ego poses, annotations per keyframe, file names, map layers; with
+    ``recovery`` (a :class:`~coirl.datamodules.synth.recovery.RecoverySpec`, for a train scene) also
+    ``clips``, the scene's recovery clips (:func:`~coirl.datamodules.synth.recovery.recovery_clips`).
     """
     errors = []
     for attempt in range(max_attempts):
@@ -536,68 +604,38 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5) -> dict:
     frames = []
     for kf in range(plan.keyframes):
         t = kf * STEPS_PER_KEYFRAME
-        ts = keyframe_timestamp(plan, kf)
         yaw = float(ego_tr.yaw[t])
         ox, oy = rear_from_centre(float(ego_tr.x[t]), float(ego_tr.y[t]), yaw)
-        lidar = lidar_xy(ox, oy, yaw)
-        anns = []
-        present = [i for i, a in enumerate(agents) if a.present[t]]
-        boxes = frame_boxes(((i, agents[i].x[t], agents[i].y[t], agents[i].yaw[t], agents[i].size) for i in present),
-                            sr.colours, lidar)
-        fracs = dict(zip(present, visibility_fractions(t, lidar, agents, present)))
-        for i in present:
-            m, a = movers[i], agents[i]
-            ax, ay = float(a.x[t]), float(a.y[t])
-            d = math.hypot(ax - lidar[0], ay - lidar[1])
-            if d > ANNOTATION_RANGE:
-                continue
-            f = float(fracs[i])
-            L, Wd, H = a.size
-            n_lidar = 0 if (f == 0.0 or d > 50.0) else int(f * 2500 * (L * H + Wd * H) / 2 / max(d, 2.0) ** 2) + 1
-            is_veh = m.category.startswith("vehicle")
-            n_radar = int(min(6, 120 / max(d, 1.0))) if (is_veh and f > 0 and d <= 50) else 0
-            vis = "4" if f == 1.0 and d < 40 else "3" if f >= 0.66 else "2" if f >= 0.33 else "1"
-            moving = a.v[t] > 0.3
-            if m.category.startswith("human"):
-                attr = "pedestrian.moving" if moving else "pedestrian.standing"
-            elif m.category == "vehicle.bicycle":
-                attr = "cycle.with_rider"
-            elif m.category.startswith("vehicle"):
-                attr = "vehicle.moving" if moving else "vehicle.parked" if m.parked else "vehicle.stopped"
-            else:
-                attr = None
-            anns.append({"agent": i, "category": m.category, "translation": [ax, ay, H / 2],
-                         "size": [Wd, L, H], "rotation": _quat_yaw(float(a.yaw[t])), "visibility": vis,
-                         "num_lidar_pts": n_lidar, "num_radar_pts": n_radar, "attribute": attr})
-        imgs = sr.renderer.render(sr.raster, (ox, oy), yaw, boxes)
-        files = {}
-        for ch in CAMERA_CHANNELS:
-            fn = f"samples/{ch}/{plan.name}__{ch}__{ts}.jpg"
-            p = root / fn
-            p.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(p), imgs[ch], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-                raise OSError(f"cv2.imwrite failed for {p}")
-            files[ch] = fn
-        fn = f"samples/{LIDAR_CHANNEL}/{plan.name}__{LIDAR_CHANNEL}__{ts}.pcd.bin"
-        p = root / fn
-        p.parent.mkdir(parents=True, exist_ok=True)
-        seen = [an for an in anns if an["num_lidar_pts"] > 0]  # one placeholder point per annotation with points
-        xy = global_to_lidar([an["translation"][:2] for an in seen], (ox, oy, yaw))
-        pts = [[x, y, an["translation"][2] - LIDAR_TRANSLATION[2], 100.0, 0.0] for (x, y), an in zip(xy, seen)]
-        np.asarray(pts, np.float32).reshape(-1, 5).tofile(p)
-        files[LIDAR_CHANNEL] = fn
-        frames.append({"timestamp": ts, "ego_translation": [ox, oy, 0.0], "ego_rotation": _quat_yaw(yaw),
-                       "files": files, "anns": anns})
+        frames.append(keyframe_record(root, plan.name, keyframe_timestamp(plan, kf), t, (ox, oy, yaw), agents, movers, sr))
     mb = MapBuilder(plan.location, seed=f"{plan.seed}-{plan.index}")
     add_world_to_map(mb, world)
     desc = f"city={plan.location}; route={plan.route}; events={','.join(placed) if placed else 'none'}"
-    return {"plan": asdict(plan), "frames": frames, "map_layers": mb.layers, "description": desc,
-            "attempts": len(errors) + 1, "errors": errors, "events": placed, "ego_tags": ego.tags}
+    rec = {"plan": asdict(plan), "frames": frames, "map_layers": mb.layers, "description": desc,
+           "attempts": len(errors) + 1, "errors": errors, "events": placed, "ego_tags": ego.tags}
+    if recovery is not None:
+        from coirl.datamodules.synth.recovery import recovery_clips
+
+        rec["clips"] = recovery_clips(plan, sim, sr, root, recovery, keyframe_record)
+    return rec
 
 
 def _worker(args):
-    plan, root = args
-    return generate_scene(plan, root)
+    plan, root, recovery = args
+    return generate_scene(plan, root, recovery=recovery)
+
+
+def scene_splits(plans: list[ScenePlan], val_fraction: float) -> list[str]:
+    """``train`` or ``val`` per plan: every ``1 / val_fraction``-th scene of a location goes to val,
+    the count rotated by the location's index so that small worlds still get val scenes."""
+    period = max(int(round(1.0 / val_fraction)), 2) if val_fraction > 0 else 0
+    per_loc: dict[str, int] = {}
+    out = []
+    for plan in plans:
+        k = per_loc.get(plan.location, 0)
+        per_loc[plan.location] = k + 1
+        shift = LOCATIONS.index(plan.location)
+        out.append("val" if period and (k + shift) % period == period - 1 else "train")
+    return out
 
 
 # ----------------------------------------------------------------------------- commands
@@ -653,17 +691,23 @@ def synthesize(out: str | FsPath, preset: str = "demo", seed: int = 0, scenes: i
         raise FileExistsError(f"{out / version} already holds a complete dataset; pass overwrite=True to replace it")
     plans = plan_scenes(preset, seed, scenes, keyframes, image_size, event_rates)
     vf = PRESETS[preset]["val_fraction"] if val_fraction is None else float(val_fraction)
+    from coirl.datamodules.synth.recovery import RecoverySpec
+
+    recovery = RecoverySpec.of(PRESETS[preset].get("recovery"))
+    if recovery is not None:
+        recovery.check(plans[0].keyframes)
+    splits = scene_splits(plans, vf)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = FsPath(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         nw = (os.cpu_count() or 1) if workers is None else int(workers)
-        jobs = [(p, str(tmp)) for p in plans]
+        jobs = [(p, str(tmp), recovery if sp == "train" else None) for p, sp in zip(plans, splits)]
         if nw > 1 and len(plans) > 1:
             with mp.get_context("fork").Pool(min(nw, len(plans))) as pool:
                 results = _with_progress(pool.imap(_worker, jobs), len(jobs), out, progress, t_start)
         else:
             results = _with_progress(map(_worker, jobs), len(jobs), out, progress, t_start)
-        meta = _write_tables(tmp, version, seed, plans, results, vf)
+        meta = _write_tables(tmp, version, seed, plans, results, splits)
         meta["seconds"] = round(time.time() - t_start, 2)
         meta["preset"] = preset
         meta["world_version"] = WORLD_VERSION
@@ -697,8 +741,31 @@ def world_version_of(dataroot: str | FsPath) -> int | None:
         return int(json.load(fh).get("world_version", 1))
 
 
+def _add_scene(w: NuScenesWriter, plan: ScenePlan, res: dict, rig: dict, cs: dict) -> None:
+    """The log, scene, samples, ego poses, sample data, instances and annotations of one scene record."""
+    log = w.add_log(plan.location, logfile=f"synth-{plan.location}-{plan.index:04d}", date_captured="2026-01-01")
+    sc = w.add_scene(plan.name, log, res["description"])
+    inst: dict[int, str] = {}
+    for fr in res["frames"]:
+        smp = w.add_sample(sc, fr["timestamp"])
+        ep = w.add_ego_pose(fr["ego_translation"], fr["ego_rotation"], fr["timestamp"])
+        for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
+            cam = rig.get(ch)
+            w.add_sample_data(smp, ep, cs[ch], fr["files"][ch], "jpg" if cam else "pcd",
+                              cam.width if cam else 0, cam.height if cam else 0, fr["timestamp"])
+        for an in fr["anns"]:
+            if an["agent"] not in inst:
+                inst[an["agent"]] = w.add_instance(an["category"])
+            attrs = [w.attribute_token(an["attribute"])] if an["attribute"] else []
+            w.add_annotation(smp, inst[an["agent"]], an["translation"], an["size"], an["rotation"],
+                             an["visibility"], an["num_lidar_pts"], an["num_radar_pts"], attrs)
+
+
 def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan], results: list[dict],
-                  val_fraction: float) -> dict:
+                  scene_split: list[str]) -> dict:
+    """The tables, splits and map expansions of the scenes, then of their recovery clips (train
+    split only, after every scene, so the scenes' tokens do not depend on the clips); returns the
+    world's meta (``scenes``: the scenes alone; ``recovery``: the clips, when there are any)."""
     w = NuScenesWriter(root, version, seed=seed)
     w.add_default_sensors()
     rig = camera_rig(tuple(plans[0].image_size))
@@ -706,36 +773,13 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
     cs[LIDAR_CHANNEL] = w.add_calibrated_sensor(LIDAR_CHANNEL, LIDAR_TRANSLATION, list(LIDAR_ROTATION.elements))
     layers_by_loc: dict[str, dict] = {}
     splits: dict[str, list[str]] = {"train": [], "val": []}
-    per_loc_count: dict[str, int] = {}
     counts = np.zeros(3, int)
     scene_meta = []
-    for plan, res in zip(plans, results):
-        log = w.add_log(plan.location, logfile=f"synth-{plan.location}-{plan.index:04d}",
-                        date_captured="2026-01-01")
-        sc = w.add_scene(plan.name, log, res["description"])
-        inst: dict[int, str] = {}
-        for fr in res["frames"]:
-            smp = w.add_sample(sc, fr["timestamp"])
-            ep = w.add_ego_pose(fr["ego_translation"], fr["ego_rotation"], fr["timestamp"])
-            for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
-                cam = rig.get(ch)
-                w.add_sample_data(smp, ep, cs[ch], fr["files"][ch], "jpg" if cam else "pcd",
-                                  cam.width if cam else 0, cam.height if cam else 0, fr["timestamp"])
-            for an in fr["anns"]:
-                if an["agent"] not in inst:
-                    inst[an["agent"]] = w.add_instance(an["category"])
-                attrs = [w.attribute_token(an["attribute"])] if an["attribute"] else []
-                w.add_annotation(smp, inst[an["agent"]], an["translation"], an["size"], an["rotation"],
-                                 an["visibility"], an["num_lidar_pts"], an["num_radar_pts"], attrs)
+    for plan, res, split in zip(plans, results, scene_split):
+        _add_scene(w, plan, res, rig, cs)
         cmds = keyframe_commands(res["frames"])
         c = np.bincount(cmds, minlength=3)
         counts += c
-        k = per_loc_count.get(plan.location, 0)
-        per_loc_count[plan.location] = k + 1
-        # every 1/val_fraction-th scene of a location goes to val
-        period = max(int(round(1.0 / val_fraction)), 2) if val_fraction > 0 else 0
-        shift = LOCATIONS.index(plan.location)  # rotate so small worlds still get val scenes
-        split = "val" if period and (k + shift) % period == period - 1 else "train"
         splits[split].append(plan.name)
         city = city_of(plan.location)
         splits.setdefault(f"{split}_{city}", []).append(plan.name)
@@ -750,6 +794,20 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
         scene_meta.append({"name": plan.name, "location": plan.location, "route": plan.route,
                            "events": res["events"], "ego": res["ego_tags"], "attempts": res["attempts"],
                            "commands": {"right": int(c[0]), "left": int(c[1]), "straight": int(c[2])}})
+    clips, dropped = [], []
+    for res in results:  # the recovery clips: train only, after every scene
+        for clip in res.get("clips", []):
+            if clip.get("dropped"):
+                dropped.append(clip["recovery"])
+                continue
+            cplan = ScenePlan(**{**clip["plan"], "image_size": tuple(clip["plan"]["image_size"])})
+            _add_scene(w, cplan, clip, rig, cs)
+            city = city_of(cplan.location)
+            for key in ("train", f"train_{city}", f"train_{cplan.location}"):
+                splits.setdefault(key, []).append(cplan.name)
+            c = np.bincount(keyframe_commands(clip["frames"]), minlength=3)
+            clips.append({"name": cplan.name, "location": cplan.location, **clip["recovery"],
+                          "commands": {"right": int(c[0]), "left": int(c[1]), "straight": int(c[2])}})
     for key in [k for k in splits if k.startswith("val")]:
         splits["test" + key[3:]] = list(splits[key])
     for city in ("singapore", "boston"):
@@ -759,10 +817,13 @@ def _write_tables(root: FsPath, version: str, seed: int, plans: list[ScenePlan],
         write_map_expansion(root, loc, lay)
     w.write(splits=splits, map_locations=layers_by_loc.keys())
     tot = counts.sum()
-    return {"seed": seed, "version": version, "scenes": scene_meta,
+    meta = {"seed": seed, "version": version, "scenes": scene_meta,
             "command_share": {"right": float(counts[0] / tot), "left": float(counts[1] / tot),
                               "straight": float(counts[2] / tot)},
             "redraws": int(sum(r["attempts"] - 1 for r in results))}
+    if clips or dropped:
+        meta["recovery"] = {"clips": clips, "dropped": dropped}
+    return meta
 
 
 __all__ = ["WORLD_VERSION", "world_version_of", "PRESETS", "ScenePlan", "SceneSimulation", "plan_scenes", "simulate_scene",
