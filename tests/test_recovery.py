@@ -12,6 +12,7 @@ import filecmp
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -65,8 +66,10 @@ def test_the_recovery_world_holds_the_demo_world_bit_for_bit_and_adds_train_clip
 
 
 def test_a_clip_starts_at_its_offset_and_drives_back_to_the_route(worlds):
+    from coirl.datamodules.synth.recovery import recovery_drive
     from coirl.sim.command import offset_pose
-    from coirl.sim.loop import expert_rear_state
+    from coirl.sim.loop import expert_rear_state, run_scene
+    from coirl.sim.planners import expert_planner
     from coirl.sim.scenes import load_scene, open_world
 
     _, rec = worlds
@@ -86,6 +89,19 @@ def test_a_clip_starts_at_its_offset_and_drives_back_to_the_route(worlds):
         assert len(xy) == 9
         want = offset_pose(expert_rear_state(scene, 5 * c["first_keyframe"]), c["lateral_m"], c["yaw_rad"])
         assert np.allclose(xy[0][:2], want[:2], atol=1e-9) and abs(math.remainder(xy[0][2] - want[2], 2 * math.pi)) < 1e-9
+        # the clip is the drive, and the drive is the closed loop's tracked expert from that start
+        k0, t0 = c["first_keyframe"], 5 * c["first_keyframe"]
+        drive = recovery_drive(SimpleNamespace(expert=scene.expert, ego=SimpleNamespace(path=scene.route)), k0,
+                               c["lateral_m"], c["yaw_rad"], 9)
+        loop = run_scene(scene, expert_planner(tracked=True), "log", first_keyframe=k0,
+                         start_offset=(c["lateral_m"], c["yaw_rad"])).ego
+        assert np.array_equal(drive, loop[t0:t0 + 41])
+        assert np.allclose(np.asarray(xy)[:, :2], drive[::5, :2], atol=1e-9)
+        # driven, not put back: every 0.1 s step of the rear axle goes along its heading (no sideways slip)
+        d = np.diff(drive[:, :2], axis=0)
+        yaw = drive[:, 2]
+        mid = yaw[:-1] + 0.5 * np.angle(np.exp(1j * np.diff(yaw)))  # the step's mean heading
+        assert np.abs(-np.sin(mid) * d[:, 0] + np.cos(mid) * d[:, 1]).max() < 0.01
         off = [_route_distance(scene, x, y, yaw) for x, y, yaw in xy]
         assert off[0] == pytest.approx(abs(c["lateral_m"]), abs=0.15)
         assert max(off[4:]) < 0.5 * abs(c["lateral_m"]) + 0.15, (c, np.round(off, 2))  # back within 2 s
@@ -126,3 +142,21 @@ def test_a_bad_recovery_entry_names_its_field(entry, field):
     assert RecoverySpec.of(None) is None and RecoverySpec.of({}) is None
     with pytest.raises(ValueError, match="does not fit a scene of 10 keyframes"):
         RecoverySpec().check(10)
+
+
+def test_a_clip_that_leaves_the_road_is_redrawn_then_dropped(tmp_path):
+    """Starts 15 m off the route lie off the road: every attempt fails the expert's checks, so no clip
+    is written and each drop says why."""
+    from coirl.datamodules.synth.generate import plan_scenes, recovery_clips, simulate_scene
+    from coirl.datamodules.synth.render_setup import scene_renderer
+
+    plan = plan_scenes("demo_recovery", 3, 1, KEYFRAMES, SIZE)[0]
+    sim = simulate_scene(plan, 0)
+    sr = scene_renderer(sim.world, plan.seed, plan.image_size, [m.category for m in sim.movers])
+    spec = RecoverySpec(clips_per_scene=2, lateral_m=(15.0, 15.0), attempts=2)
+    out = recovery_clips(plan, sim, sr, tmp_path, spec)
+    assert [c.get("dropped") for c in out] == [True, True]
+    assert all("leaves the drivable area" in " ".join(c["recovery"]["problems"]) for c in out)
+    assert not any(tmp_path.rglob("*.jpg"))
+    ok = recovery_clips(plan, sim, sr, tmp_path, RecoverySpec(clips_per_scene=1))
+    assert len(ok[0]["frames"]) == 9 and len(list(tmp_path.rglob("*.jpg"))) == 9 * 6

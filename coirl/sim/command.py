@@ -32,14 +32,13 @@ At a logged pose (the ego on the expert's log) all three are the cache's command
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from coirl.datamodules.prepare import ego_offsets
 from coirl.datamodules.schema import CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT, N_FUTURE
 from coirl.datamodules.synth.frames import centre_from_rear, global_to_lidar, lidar_xy, rear_from_centre
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
+from coirl.sim.expert import offset_pose  # noqa: F401 (where the loop and the diagnostics import it)
 
 COMMAND_RULES = ("route_frame", "ego_frame", "log")
 COMMAND_NAMES = {CMD_RIGHT: "right", CMD_LEFT: "left", CMD_STRAIGHT: "straight"}
@@ -158,13 +157,3 @@ def command_flips(ticks: list[dict[str, int]]) -> dict:
     flips = {r: sum(c[r] != c["log"] for c in ticks) for r in COMMAND_RULES if r != "log"}
     counts = {r: {name: sum(c[r] == k for c in ticks) for k, name in COMMAND_NAMES.items()} for r in COMMAND_RULES}
     return {"ticks": len(ticks), "flips": flips, "counts": counts}
-
-
-def offset_pose(pose: np.ndarray, lateral: float, dyaw: float) -> np.ndarray:
-    """A copy of the rear-axle state ``pose [5]`` moved ``lateral`` m to its left (right when
-    negative) and turned by ``dyaw`` rad (counter-clockwise); speed and wheel angle kept."""
-    out = np.array(pose, float)
-    out[0] -= lateral * math.sin(pose[2])
-    out[1] += lateral * math.cos(pose[2])
-    out[2] = math.remainder(pose[2] + dyaw, 2 * math.pi)
-    return out

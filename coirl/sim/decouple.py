@@ -32,9 +32,8 @@ import numpy as np
 
 from coirl.datamodules.schema import N_FUTURE
 from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
-from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
-from coirl.datamodules.synth.traffic import DT
 from coirl.sim.command import ego_arclength
+from coirl.sim.expert import log_progress  # noqa: F401 (also this module's name)
 
 DECOUPLE_MODES = ("none", "speed_from_log", "lateral_from_log")
 MIN_SEGMENT_M = 1e-9  # a polyline segment shorter than this has no direction
@@ -77,15 +76,6 @@ def resample_path(path_pts: np.ndarray, arclengths: np.ndarray) -> np.ndarray:
 def _displacements(pts: np.ndarray) -> np.ndarray:
     """Points ``[n, 2]`` after the origin -> per-step displacements ``[n, 2]`` from the origin."""
     return np.diff(np.concatenate([np.zeros((1, 2)), pts]), axis=0)
-
-
-def log_progress(scene, t: int, n: int = N_FUTURE) -> np.ndarray:
-    """The expert's logged arc length along its route ``[n]`` at steps ``t + 5k`` (k = 1..n); past
-    the log's end it goes on at its last speed (as :func:`coirl.sim.loop.expert_plan` does)."""
-    e = scene.expert
-    steps = t + STEPS_PER_KEYFRAME * np.arange(1, n + 1)
-    last = e.n - 1
-    return np.where(steps <= last, e.s[np.minimum(steps, last)], e.s[last] + e.v[last] * (steps - last) * DT)
 
 
 def log_arclengths(scene, pose: np.ndarray, t: int, n: int = N_FUTURE) -> np.ndarray:

@@ -26,7 +26,6 @@ Per tick at step ``t`` (keyframe ``k``):
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -34,8 +33,8 @@ import numpy as np
 import torch
 
 from coirl.config import UserError
-from coirl.datamodules.schema import CAMERAS, N_FUTURE, N_HISTORY
-from coirl.datamodules.synth.frames import centre_from_rear, global_to_lidar, lidar_xy, plan_to_global, rear_from_centre
+from coirl.datamodules.schema import CAMERAS, N_HISTORY
+from coirl.datamodules.synth.frames import centre_from_rear, global_to_lidar, lidar_xy, plan_to_global
 from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME
 from coirl.datamodules.synth.render_setup import SceneRenderer
 from coirl.datamodules.synth.rig import Calibration
@@ -44,7 +43,8 @@ from coirl.sim.agents import REACT_HORIZON_S, AgentTracks, ego_prediction, log_t
 from coirl.sim.batch import (ViewSpec, agent_keys, drivable_bev, history_and_command, lidar2img, normalised_views,
                              planner_batch)
 from coirl.sim.command import COMMAND_RULES, commands, offset_pose, path_arclength, route_target  # noqa: F401
-from coirl.sim.decouple import DECOUPLE_MODES, decouple as decoupled_plan, log_progress
+from coirl.sim.decouple import DECOUPLE_MODES, decouple as decoupled_plan
+from coirl.sim.expert import expert_plan, expert_rear_state, log_progress  # noqa: F401
 from coirl.sim.planners import Planner
 from coirl.sim.render import render_views, scene_renderer
 from coirl.sim.scenes import SimScene
@@ -82,24 +82,6 @@ class SceneRun:
     commands: list[dict[str, int]] = field(default_factory=list)
     start_offset: tuple[float, float] = (0.0, 0.0)
     decouple: str = "none"
-
-
-def expert_rear_state(scene: SimScene, t: int) -> np.ndarray:
-    """``[5]`` rear-axle state of the logged expert at step ``t`` (wheel angle from the route's curvature)."""
-    e = scene.expert
-    x, y = rear_from_centre(float(e.x[t]), float(e.y[t]), float(e.yaw[t]))
-    kappa = float(np.interp(e.s[t], scene.route.s, scene.route.kappa))
-    return np.array([x, y, float(e.yaw[t]), float(e.v[t]), math.atan(Limits().wheelbase * kappa)])
-
-
-def expert_plan(scene: SimScene, pose: np.ndarray, t: int, n: int = N_FUTURE) -> np.ndarray:
-    """The expert's logged lidar positions at ``t + 5k`` (k = 1..n) as per-step displacements
-    ``[n, 2]`` from the lidar at ``pose``; past the log's end the expert goes on along its route
-    at its last speed."""
-    cx, cy, yaw = scene.route.pose(log_progress(scene, t, n))
-    pts = np.stack([lidar_xy(*rear_from_centre(a, b, c), c) for a, b, c in zip(cx, cy, yaw)])
-    loc = np.concatenate([np.zeros((1, 2)), global_to_lidar(pts, tuple(pose[:3]))])
-    return np.diff(loc, axis=0)
 
 
 @dataclass

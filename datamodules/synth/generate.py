@@ -20,7 +20,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path as FsPath
 
 import cv2
@@ -31,7 +31,7 @@ from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok
 from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
 from coirl.datamodules.synth.render_setup import JPEG_QUALITY, frame_boxes, scene_renderer
 from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
-from coirl.datamodules.synth.traffic import DT, SIZES, Mover, Traj, drive, simulate
+from coirl.datamodules.synth.traffic import DT, SIZES, STEPS_PER_KEYFRAME, Mover, Traj, drive, simulate
 from coirl.datamodules.synth.world import (
     CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
 from coirl.datamodules.synth.writer import (
@@ -49,7 +49,6 @@ ROUTES = ("left", "right", "straight")
 # The planned route cycle: turns twice as often as straight routes (straight routes still hold
 # S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
 ROUTE_CYCLE = ("right", "left", "straight", "right", "left")
-STEPS_PER_KEYFRAME = 5  # 10 Hz simulation, 2 Hz keyframes
 KEYFRAME_US = 500_000  # microseconds between keyframes (2 Hz)
 EVENTS = ("ped_step_out", "cut_in", "hard_brake", "stalled")
 ANNOTATION_RANGE = 60.0  # m around the ego
@@ -613,10 +612,34 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5, recovery=N
     rec = {"plan": asdict(plan), "frames": frames, "map_layers": mb.layers, "description": desc,
            "attempts": len(errors) + 1, "errors": errors, "events": placed, "ego_tags": ego.tags}
     if recovery is not None:
-        from coirl.datamodules.synth.recovery import recovery_clips
-
-        rec["clips"] = recovery_clips(plan, sim, sr, root, recovery, keyframe_record)
+        rec["clips"] = recovery_clips(plan, sim, sr, root, recovery)
     return rec
+
+
+def recovery_clips(plan: ScenePlan, sim: SceneSimulation, sr, root: FsPath, spec) -> list[dict]:
+    """The recovery clips of one train scene (:mod:`coirl.datamodules.synth.recovery`), rendered
+    and written under ``root`` as scenes ``<scene>-recovery-<j>``: each a record of the form
+    :func:`generate_scene` returns, with ``recovery`` (its start and attempts); a clip whose every
+    draw failed the expert's checks is ``{"dropped": True, "recovery": ...}`` (no files)."""
+    from coirl.datamodules.synth.recovery import RECOVERY_SLOT_US, RECOVERY_T0_US, draw_clip
+
+    out = []
+    for j in range(spec.clips_per_scene):
+        info, ego = draw_clip(plan, sim, spec, j)
+        if ego is None:
+            out.append({"dropped": True, "recovery": info})
+            continue
+        k0 = info["first_keyframe"]
+        clip = replace(plan, name=f"{plan.name}-recovery-{j}", keyframes=spec.keyframes, events=[],
+                       timestamp0=plan.timestamp0 + RECOVERY_T0_US + j * RECOVERY_SLOT_US, extra={"recovery_of": plan.name})
+        frames = [keyframe_record(root, clip.name, keyframe_timestamp(clip, kf), (k0 + kf) * STEPS_PER_KEYFRAME,
+                                  tuple(ego[kf * STEPS_PER_KEYFRAME, :3]), sim.agents, sim.movers, sr)
+                  for kf in range(spec.keyframes)]
+        desc = (f"city={plan.location}; route={plan.route}; recovery of {plan.name} from keyframe {k0}: "
+                f"{info['lateral_m']:+.2f} m, {math.degrees(info['yaw_rad']):+.1f} deg")
+        out.append({"plan": asdict(clip), "frames": frames, "map_layers": {}, "description": desc, "attempts": 1,
+                    "errors": [], "events": [], "ego_tags": ["recovery"], "recovery": info})
+    return out
 
 
 def _worker(args):

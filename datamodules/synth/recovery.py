@@ -8,16 +8,16 @@ failure). A recovery clip gives it labelled states off the path:
 1. a start: keyframe ``k0`` of a train scene, the expert's logged rear-axle pose moved sideways by
    ``d`` m and turned by ``psi`` (:func:`coirl.sim.command.offset_pose`; ``|d|`` uniform in
    ``lateral_m``, ``|psi|`` uniform in ``yaw_deg``, each sign drawn);
-2. the drive back: from there the closed loop (:func:`coirl.sim.loop.run_scene`) with the tracked
-   expert as the planner: every 0.5 s the plan is the expert's logged lidar positions 0.5..3 s
-   ahead (its route, at the log's own progress: the world's driver sets the speed), and the
-   simulator's tracker follows it, so the ego converges onto the route within its steering and
-   acceleration limits. The other road users replay their logs;
+2. the drive back (:func:`recovery_drive`): from there the closed loop's tracked expert, as
+   :func:`coirl.sim.loop.run_scene` drives it: every 0.5 s the plan is the expert's logged lidar
+   positions 0.5..3 s ahead (its route, at the log's own progress: the world's driver sets the
+   speed, :func:`coirl.sim.expert.expert_plan`), and the simulator's tracker follows it, so the ego
+   converges onto the route within its steering and acceleration limits. The other road users
+   replay their logs;
 3. the clip: ``keyframes`` keyframes from ``k0`` of that drive, rendered and annotated as the
-   world renders any keyframe (:func:`coirl.datamodules.synth.generate.keyframe_record`), and
-   written as a scene of its own (``<scene>-recovery-<j>``) in the train split. The imitation
-   label of a clip keyframe is what the prepared cache reads from its ego poses: the recovery
-   drive itself.
+   world renders any keyframe, and written as a scene of its own (``<scene>-recovery-<j>``) in the
+   train split (:func:`coirl.datamodules.synth.generate.recovery_clips`). The imitation label of
+   a clip keyframe is what the prepared cache reads from its ego poses: the recovery drive itself.
 
 A clip whose drive overlaps an agent or leaves the drivable area
 (:func:`coirl.datamodules.synth.expert.verify_expert`) is redrawn up to ``attempts`` times and
@@ -32,13 +32,17 @@ its second keyframe on the history is the recovery itself.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
 from coirl.datamodules.synth.expert import verify_expert
-from coirl.datamodules.synth.frames import centre_from_rear
-from coirl.datamodules.synth.traffic import Traj
+from coirl.datamodules.synth.frames import centre_from_rear, plan_to_global
+from coirl.datamodules.synth.traffic import STEPS_PER_KEYFRAME, Traj
+from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
+from coirl.sim.expert import expert_plan, expert_rear_state, offset_pose
+from coirl.sim.tracker import Gains, Limits, track
 
 RECOVERY_STREAM = 104729  # the clips' own generator stream, beside the scene's seed
 RECOVERY_T0_US = 20_000_000  # clip j of a scene starts 20 s + j x slot after the scene's first timestamp
@@ -110,75 +114,54 @@ def draw_start(rng: np.random.Generator, spec: RecoverySpec, scene_keyframes: in
     return k0, d, psi
 
 
-def centre_traj(ego: np.ndarray, first: int, last: int) -> Traj:
-    """The ego's box-centre :class:`Traj` over steps ``first..last`` of rear-axle states ``ego [N, 5]``."""
-    st = ego[first:last + 1]
-    cx, cy = zip(*(centre_from_rear(float(x), float(y), float(yaw)) for x, y, yaw in st[:, :3]))
-    n = len(st)
-    from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
-
-    return Traj(np.asarray(cx), np.asarray(cy), st[:, 2].copy(), st[:, 3].copy(), np.zeros(n), np.ones(n, bool),
+def centre_traj(ego: np.ndarray) -> Traj:
+    """The ego's box-centre :class:`Traj` of rear-axle states ``ego [T, 5]``."""
+    cx, cy = zip(*(centre_from_rear(float(x), float(y), float(yaw)) for x, y, yaw in ego[:, :3]))
+    n = len(ego)
+    return Traj(np.asarray(cx), np.asarray(cy), ego[:, 2].copy(), ego[:, 3].copy(), np.zeros(n), np.ones(n, bool),
                 (EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT), 0)
 
 
-def recovery_drive(scene, k0: int, d: float, psi: float) -> np.ndarray:
-    """Rear-axle states ``[N, 5]`` of the tracked expert from keyframe ``k0`` of ``scene`` (a
-    :class:`coirl.sim.scenes.SimScene`), started ``d`` m sideways and ``psi`` rad turned off the
-    logged pose, the agents on their logs (NaN before ``k0``'s step is the log)."""
-    from coirl.sim.loop import run_scene
-    from coirl.sim.planners import expert_planner
-
-    return run_scene(scene, expert_planner(tracked=True), "log", first_keyframe=k0, start_offset=(d, psi)).ego
-
-
-def recovery_clips(plan, sim, sr, root, spec: RecoverySpec, keyframe_record) -> list[dict]:
-    """The recovery clips of one train scene: each a record of the form
-    :func:`coirl.datamodules.synth.generate.generate_scene` returns (its ``plan`` the clip's), files
-    written under ``root``, plus ``recovery`` (the base scene, the start, the attempts).
-
-    Args:
-        plan: the scene's :class:`~coirl.datamodules.synth.generate.ScenePlan`.
-        sim: its :class:`~coirl.datamodules.synth.generate.SceneSimulation`.
-        sr: its renderer (:func:`coirl.datamodules.synth.render_setup.scene_renderer`).
-        keyframe_record: the generator's keyframe writer (passed in: this module is imported by it).
-    """
-    from coirl.datamodules.synth.generate import STEPS_PER_KEYFRAME, keyframe_timestamp
-    from coirl.sim.scenes import SimScene
-
-    spec.check(plan.keyframes)
-    scene = SimScene(plan.name, plan, sim.world, sim.expert, sim.ego.path, sim.agents, sim.movers, list(sim.events),
-                     list(sim.ego.tags), "train")
-    out = []
-    for j in range(spec.clips_per_scene):
-        rng = np.random.default_rng([plan.seed, RECOVERY_STREAM, j])
-        problems: list[str] = []
-        for attempt in range(spec.attempts):
-            k0, d, psi = draw_start(rng, spec, plan.keyframes)
-            ego = recovery_drive(scene, k0, d, psi)
-            t0, t1 = k0 * STEPS_PER_KEYFRAME, (k0 + spec.keyframes - 1) * STEPS_PER_KEYFRAME
-            agents = [_window(a, t0, t1) for a in sim.agents]
-            problems = verify_expert(centre_traj(ego, t0, t1), agents, sim.world.drivable)
-            if not problems:
-                break
-        else:
-            out.append({"dropped": True, "recovery": {"of": plan.name, "clip": j, "problems": problems}})
-            continue
-        clip = replace(plan, name=f"{plan.name}-recovery-{j}", keyframes=spec.keyframes,
-                       timestamp0=plan.timestamp0 + RECOVERY_T0_US + j * RECOVERY_SLOT_US, events=[],
-                       extra={"recovery_of": plan.name})
-        frames = [keyframe_record(root, clip.name, keyframe_timestamp(clip, kf), (k0 + kf) * STEPS_PER_KEYFRAME,
-                                  tuple(ego[(k0 + kf) * STEPS_PER_KEYFRAME, :3]), sim.agents, sim.movers, sr)
-                  for kf in range(spec.keyframes)]
-        desc = (f"city={plan.location}; route={plan.route}; recovery of {plan.name} from keyframe {k0}: "
-                f"{d:+.2f} m, {math.degrees(psi):+.1f} deg")
-        out.append({"plan": asdict(clip), "frames": frames, "map_layers": {}, "description": desc, "attempts": 1,
-                    "errors": [], "events": [], "ego_tags": ["recovery"],
-                    "recovery": {"of": plan.name, "clip": j, "first_keyframe": k0, "lateral_m": d, "yaw_rad": psi,
-                                 "attempts": attempt + 1}})
-    return out
+def recovery_drive(sim, k0: int, d: float, psi: float, keyframes: int, limits: Limits = Limits(),
+                   gains: Gains = Gains()) -> np.ndarray:
+    """Rear-axle states ``[(keyframes - 1) x 5 + 1, 5]`` (x, y, yaw, v, wheel angle) at 10 Hz from
+    keyframe ``k0`` of the scene ``sim`` (a :class:`~coirl.datamodules.synth.generate.SceneSimulation`
+    or anything with its ``expert`` and the route as ``ego.path``): the tracked expert, started
+    ``d`` m sideways and ``psi`` rad turned off the logged pose. ``tests/test_recovery.py`` checks
+    it against :func:`coirl.sim.loop.run_scene` with the tracked expert and that start offset."""
+    scene = SimpleNamespace(expert=sim.expert, route=sim.ego.path)
+    t0, n = k0 * STEPS_PER_KEYFRAME, (keyframes - 1) * STEPS_PER_KEYFRAME
+    ego = np.empty((n + 1, 5))
+    ego[0] = offset_pose(expert_rear_state(scene, t0), d, psi)
+    for k in range(keyframes - 1):
+        i = k * STEPS_PER_KEYFRAME
+        pose = ego[i]
+        pts = plan_to_global(expert_plan(scene, pose, t0 + i), tuple(pose[:3]))
+        ego[i + 1:i + STEPS_PER_KEYFRAME + 1], _ = track(pose, pts, STEPS_PER_KEYFRAME, limits, gains)
+    return ego
 
 
 def _window(a: Traj, t0: int, t1: int) -> Traj:
     """Agent ``a`` over steps ``t0..t1``."""
     s = slice(t0, t1 + 1)
     return Traj(a.x[s], a.y[s], a.yaw[s], a.v[s], a.s[s], a.present[s], a.size, a.horizon_steps)
+
+
+def draw_clip(plan, sim, spec: RecoverySpec, j: int) -> tuple[dict, np.ndarray | None]:
+    """Clip ``j`` of a train scene (``plan``, its simulation ``sim``): ``(info, ego)`` with the drive's
+    rear-axle states ``ego`` (:func:`recovery_drive`) and ``info`` (the base scene, the clip's index,
+    its first keyframe, offsets and attempts); ``ego`` None when every attempt overlapped an agent or
+    left the drivable area (``info["problems"]`` says how the last one failed)."""
+    spec.check(plan.keyframes)
+    rng = np.random.default_rng([plan.seed, RECOVERY_STREAM, j])
+    problems: list[str] = []
+    for attempt in range(spec.attempts):
+        k0, d, psi = draw_start(rng, spec, plan.keyframes)
+        ego = recovery_drive(sim, k0, d, psi, spec.keyframes)
+        t0 = k0 * STEPS_PER_KEYFRAME
+        agents = [_window(a, t0, t0 + len(ego) - 1) for a in sim.agents]
+        problems = verify_expert(centre_traj(ego), agents, sim.world.drivable)
+        if not problems:
+            return {"of": plan.name, "clip": j, "first_keyframe": k0, "lateral_m": d, "yaw_rad": psi,
+                    "attempts": attempt + 1}, ego
+    return {"of": plan.name, "clip": j, "problems": problems}, None
