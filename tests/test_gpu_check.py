@@ -4,6 +4,7 @@ copy of docs/performance.md (never the repository's file)."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -15,11 +16,27 @@ from tests.conftest import REPO
 PERFORMANCE = REPO / "docs" / "performance.md"
 
 
-def test_cpu_smoke_prints_consistent_values_and_replaces_only_the_gpu_section(tmp_path, capsys):
+def test_cpu_smoke_prints_consistent_values_and_replaces_only_the_gpu_section(tmp_path, capsys, monkeypatch):
+    """The second run (its section replaces the first's) replays the first run's measurements
+    (``measure_steps`` and ``latency``, recorded as they returned): everything else of ``main``
+    runs again, and measuring twice would only repeat the first run's ~15 s of export and steps."""
     original = PERFORMANCE.read_text()
     assert original.count(gpu_check.BEGIN) == 1 and original.count(gpu_check.END) == 1
     out = tmp_path / "performance.md"
     out.write_text(original)
+    recorded: dict[str, list] = {"measure_steps": [], "latency": []}
+
+    def recording(name: str):
+        real = getattr(gpu_check, name)
+
+        def f(*args, **kwargs):
+            result = real(*args, **kwargs)
+            recorded[name].append(copy.deepcopy(result))
+            return result
+        return f
+
+    for name in recorded:
+        monkeypatch.setattr(gpu_check, name, recording(name))
     printed = gpu_check.main(["--cpu-smoke", "--out", str(out)])
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-1] == "coirl_over_law_step_ratio_bf16: nan"  # fp32 only on CPU
@@ -54,8 +71,17 @@ def test_cpu_smoke_prints_consistent_values_and_replaces_only_the_gpu_section(tm
     assert [r.split(" | ")[1] for r in rows] == ["1", "2"]
     assert f"{printed['coirl_over_law_step_ratio_fp32_b1']:.3f}" in rows[0]
     assert PERFORMANCE.read_text() == original  # the repository's file untouched
-    gpu_check.main(["--cpu-smoke", "--out", str(out)])  # a second run replaces its own section
-    assert out.read_text().count(gpu_check.BEGIN) == 1
+    assert [len(v) for v in recorded.values()] == [2, 1]  # batch 1 and 2; one latency part
+
+    for name, results in recorded.items():
+        monkeypatch.setattr(gpu_check, name, lambda *a, _r=iter(results), **k: copy.deepcopy(next(_r)))
+    again = gpu_check.main(["--cpu-smoke", "--out", str(out)])  # a second run replaces its own section
+    rewritten = out.read_text()
+    assert rewritten.count(gpu_check.BEGIN) == 1 and rewritten.count(gpu_check.END) == 1
+    assert rewritten.startswith(head) and rewritten.endswith(tail)
+    assert [line for line in rewritten.splitlines() if line.startswith("| fp32 |")] == rows
+    assert {k: v for k, v in again.items() if k != "gpu_check_seconds"} == pytest.approx(
+        {k: v for k, v in printed.items() if k != "gpu_check_seconds"}, nan_ok=True)
 
 
 def test_gpu_check_bad_input_is_one_clear_error(tmp_path):

@@ -141,53 +141,135 @@ def test_demo_shaped_run_killed_mid_epoch_resumes_exactly_across_epochs(tiny_wor
     _same_run(full, resumed, tmp_path, ("full", "resumed"))
 
 
-def _fit_process(world: Path, out: Path, *extra: str) -> "subprocess.Popen":
-    """``coirl fit`` of the demo config on the tiny world in its own process: epochs of 3
-    iterations, 9 in all, augmentation on, a checkpoint (``last.ckpt``) every iteration."""
-    import subprocess
-    import sys
+# One interpreter that has imported ``coirl fit``'s modules, forking a child per run (a line of
+# JSON on stdin: the arguments and the log file; it answers the child's pid, then its exit status
+# as subprocess reports it): a fresh Python with torch and Lightning is ~8 s of each ~13 s run.
+# Each child is a process of its own, running ``coirl fit`` as the console does (sys.argv, main()).
+FORK_SERVER = r"""
+import json, os, sys
+sys.argv[0] = "coirl"
+from coirl.cli import main
+import coirl.lightning_cli, coirl.module, lightning.pytorch  # what `coirl fit` imports on its way
+for line in sys.stdin:
+    job = json.loads(line)
+    pid = os.fork()
+    if pid == 0:
+        fd = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        sys.argv = ["coirl", *job["args"]]
+        code = 0
+        try:
+            main()
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except BaseException:
+            import traceback
+            traceback.print_exc()
+            code = 1
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    print(json.dumps({"pid": pid}), flush=True)
+    print(json.dumps({"returncode": os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])}), flush=True)
+"""
 
-    from tests.conftest import cli_args
 
-    args = cli_args(world, "configs/demo.yaml", extra=(
-        "--trainer.fast_dev_run", "0", "--trainer.max_steps", "9", "--trainer.limit_train_batches", "3",
-        "--trainer.limit_val_batches", "0", "--data.augment", "true", "--data.holdout_scenes", "1",
-        "--competition.every_n_steps", "2", "--trainer.logger", "false", "--num_threads", "1",
-        "--trainer.default_root_dir", str(out), "--model.test_output", str(out / "test.json"),
-        "--trainer.limit_test_batches", "2", "--test_after_fit", "true", *extra))
-    overlay = out / "ckpt.yaml"
-    out.mkdir(parents=True, exist_ok=True)
-    overlay.write_text("trainer:\n  callbacks:\n    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
-                       f"      init_args: {{dirpath: {out / 'ckpt'}, every_n_train_steps: 1, save_last: true, save_top_k: 0}}\n")
-    return subprocess.Popen([sys.executable, "-c", "import sys; from coirl.cli import main; sys.argv[0] = 'coirl'; main()",
-                             "fit", *args, "--config", str(overlay)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+class FitProcesses:
+    """``coirl fit`` runs of the demo config on the tiny world, each in a process of its own
+    (forked by :data:`FORK_SERVER`, one at a time): epochs of 3 iterations, 9 in all,
+    augmentation on, a checkpoint (``last.ckpt``) every iteration."""
+
+    def __init__(self, world: Path) -> None:
+        import subprocess
+        import sys
+
+        self.world = world
+        self.server = subprocess.Popen([sys.executable, "-c", FORK_SERVER], stdin=subprocess.PIPE,
+                                       stdout=subprocess.PIPE, text=True)
+
+    def _answer(self, key: str):
+        import json
+
+        line = self.server.stdout.readline()
+        assert line, f"the fork server exited ({self.server.poll()})"
+        return json.loads(line)[key]
+
+    def start(self, out: Path, *extra: str) -> int:
+        """Starts one run writing under ``out``; returns its pid (:meth:`wait` for its end)."""
+        import json
+
+        from tests.conftest import cli_args
+
+        args = cli_args(self.world, "configs/demo.yaml", extra=(
+            "--trainer.fast_dev_run", "0", "--trainer.max_steps", "9", "--trainer.limit_train_batches", "3",
+            "--trainer.limit_val_batches", "0", "--data.augment", "true", "--data.holdout_scenes", "1",
+            "--competition.every_n_steps", "2", "--trainer.logger", "false", "--num_threads", "1",
+            "--trainer.default_root_dir", str(out), "--model.test_output", str(out / "test.json"),
+            "--trainer.limit_test_batches", "2", "--test_after_fit", "true", *extra))
+        overlay = out / "ckpt.yaml"
+        out.mkdir(parents=True, exist_ok=True)
+        overlay.write_text("trainer:\n  callbacks:\n    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
+                           f"      init_args: {{dirpath: {out / 'ckpt'}, every_n_train_steps: 1, save_last: true, save_top_k: 0}}\n")
+        self.log = out / "fit.log"
+        self.server.stdin.write(json.dumps({"args": ["fit", *args, "--config", str(overlay)], "log": str(self.log)}) + "\n")
+        self.server.stdin.flush()
+        return self._answer("pid")
+
+    def wait(self) -> tuple[int, str]:
+        """The last run's exit status (``-9``: SIGKILL) and output."""
+        code = self._answer("returncode")
+        return code, self.log.read_text()
+
+    def run(self, out: Path, *extra: str) -> tuple[int, str]:
+        self.start(out, *extra)
+        return self.wait()
+
+    def close(self) -> None:
+        self.server.stdin.close()
+        self.server.wait(timeout=60)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (the fork server reaps its children as they end)."""
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def test_sigkilled_fit_resumes_exactly(tiny_world, tmp_path):
     """``coirl fit`` SIGKILLed (no teardown, maybe in the middle of writing a checkpoint) as soon
     as its first ``last.ckpt`` exists, then resumed with ``--ckpt_path .../last.ckpt``, ends with
     the uninterrupted run's final weights and test table; the resume crosses an epoch boundary."""
+    import contextlib
     import json
+    import os
     import signal
     import time
 
-    full = _fit_process(tiny_world, tmp_path / "full")
-    out, _ = full.communicate(timeout=600)
-    assert full.returncode == 0, out[-3000:]
-    killed = _fit_process(tiny_world, tmp_path / "killed")
-    last = tmp_path / "killed" / "ckpt" / "last.ckpt"
-    deadline = time.monotonic() + 600
-    while not last.exists() and killed.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    killed.send_signal(signal.SIGKILL)
-    out, _ = killed.communicate(timeout=60)
-    assert killed.returncode == -signal.SIGKILL, out[-3000:]
-    step = torch.load(str(last), map_location="cpu", weights_only=False)["global_step"]  # a whole file (atomic)
-    assert 1 <= step < 6, step  # at least one epoch boundary (3, 6) lies ahead
-    resumed = _fit_process(tiny_world, tmp_path / "resumed", "--ckpt_path", str(last))
-    out, _ = resumed.communicate(timeout=600)
-    assert resumed.returncode == 0, out[-3000:]
+    runs = FitProcesses(tiny_world)
+    try:
+        code, out = runs.run(tmp_path / "full")
+        assert code == 0, out[-3000:]
+        pid = runs.start(tmp_path / "killed")
+        last = tmp_path / "killed" / "ckpt" / "last.ckpt"
+        deadline = time.monotonic() + 600
+        while not last.exists() and _alive(pid) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        with contextlib.suppress(ProcessLookupError):  # (ended on its own: the status below says how)
+            os.kill(pid, signal.SIGKILL)
+        code, out = runs.wait()
+        assert code == -signal.SIGKILL, out[-3000:]
+        step = torch.load(str(last), map_location="cpu", weights_only=False)["global_step"]  # a whole file (atomic)
+        assert 1 <= step < 6, step  # at least one epoch boundary (3, 6) lies ahead
+        code, out = runs.run(tmp_path / "resumed", "--ckpt_path", str(last))
+        assert code == 0, out[-3000:]
+    finally:
+        runs.close()
     a = torch.load(str(tmp_path / "full" / "ckpt" / "last.ckpt"), map_location="cpu", weights_only=False)
     b = torch.load(str(tmp_path / "resumed" / "ckpt" / "last.ckpt"), map_location="cpu", weights_only=False)
     assert a["global_step"] == b["global_step"] == 9

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -237,9 +238,26 @@ def test_paper_config_reward_is_the_release_behaviour():
 
 
 def test_rewards_and_metrics_do_not_import_each_other():
-    """The competition score, which needs both, lives in coirl.callbacks: neither package loads the other."""
-    code = ("import sys, importlib; importlib.import_module(sys.argv[1]); "
-            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('coirl.')}))")
-    for mod, other in (("coirl.rewards", "metrics"), ("coirl.metrics", "rewards")):
-        out = subprocess.run([sys.executable, "-c", code, mod], capture_output=True, text=True, check=True).stdout
-        assert "geometry" in out and f"'{other}'" not in out, (mod, out)
+    """The competition score, which needs both, lives in coirl.callbacks: neither package loads the other.
+
+    One fresh interpreter for both (a Python start with torch and lightning is most of the cost):
+    it imports each package with no ``coirl`` module loaded, dropping every ``coirl`` module from
+    ``sys.modules`` in between, so the second import runs all of its ``coirl`` imports afresh
+    (only third-party modules stay loaded, and they import no ``coirl`` module)."""
+    code = ("import sys, importlib, json\n"
+            "seen = {}\n"
+            "for mod in sys.argv[1:]:\n"
+            "    assert not [m for m in sys.modules if m == 'coirl' or m.startswith('coirl.')]\n"
+            "    importlib.import_module(mod)\n"
+            "    seen[mod] = sorted({m.split('.')[1] for m in sys.modules if m.startswith('coirl.')})\n"
+            "    for m in [m for m in sys.modules if m == 'coirl' or m.startswith('coirl.')]:\n"
+            "        del sys.modules[m]\n"
+            "print(json.dumps(seen))\n")
+    pairs = (("coirl.rewards", "metrics"), ("coirl.metrics", "rewards"))
+    out = subprocess.run([sys.executable, "-c", code, *(mod for mod, _ in pairs)], capture_output=True, text=True,
+                         check=True).stdout
+    seen = json.loads(out)
+    assert list(seen) == [mod for mod, _ in pairs], out
+    for mod, other in pairs:
+        assert "geometry" in seen[mod] and other not in seen[mod], (mod, seen[mod])
+        assert mod.split(".")[1] in seen[mod], (mod, seen[mod])
