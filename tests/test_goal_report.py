@@ -136,3 +136,18 @@ def test_header_names_each_reused_row_and_the_worlds_statement_names_only_what_r
     assert "gave every figure of the ladder and its verdicts;" in worlds_statement(doc)
     doc["diagnostics"] = [{"row": "C"}]
     assert "gave every figure of the ladder, its verdicts and the diagnostics;" in worlds_statement(doc)
+
+
+def test_a_candidate_significantly_below_law_is_said_to_be_so():
+    """A candidate below LAW on every seed (0.05 against 0.10-0.14): the permutation p is 2/252, so it
+    is significant after Holm over the one goal, and the sentence says it scores below, not only that
+    it does not beat LAW."""
+    doc = _doc()
+    doc["results"] = [r for r in doc["results"] if r["name"] == "L"] + [
+        _run("W", s, 0.05, 0.05, 1.0 + 0.01 * s) for s in range(5)]
+    doc["plan"] = {**doc["plan"], "runs": [{"name": "L"}, {"name": "W"}],
+                   "ladder": {"goal": [{"label": "worse", "candidate": "W", "law": "L"}]}, "sections": ["ladder_goal"]}
+    md = render_markdown(doc, [])
+    assert "| worse | W | 0.050 | 0.120 | 0.800 | 0.460 | -10 % | lower by 0.070 | 0.008 | 0.008 |" in md
+    assert ("the goal is not met: it closes -10 % of the gap, not half: 0.410 PDMS short of the target 0.460; it scores "
+            "significantly below L after the correction (Holm p = 0.008, difference -0.070).") in md

@@ -128,7 +128,10 @@ def goal_section(doc: dict, ctx: dict) -> list[str]:
         if not c["half_gap"]:
             misses.append(f"it closes {c['closed'] * 100:.0f} % of the gap, not half: {c['target'] - c['cand']:.3f} PDMS "
                           f"short of the target {c['target']:.3f}")
-        if not c["beats"]:
+        if not c["beats"] and test is not None and test["holm"] < alpha and test["diff"] < 0:
+            misses.append(f"it scores significantly below {label(g['law'])} after the correction (Holm p = "
+                          f"{test['holm']:.3f}, difference {test['diff']:+.3f})")
+        elif not c["beats"]:
             misses.append("it does not beat " + label(g["law"]) + (
                 f" after the correction (Holm p = {test['holm']:.3f}, difference {test['diff']:+.3f})" if test else ""))
         if not c["l2_ok"]:
