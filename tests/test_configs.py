@@ -234,3 +234,13 @@ def test_fingerprint_tolerance_is_per_loss_and_counts_adam_sign_flips():
     assert [d.split(":")[0] for d in compare(got(act=-0.04), want, lr)] == ["losses.train/loss_act"]
     assert [d.split(":")[0] for d in compare(got(total=1.0 + 41 * lr), want, lr)] == ["params.sum"]
     assert [d.split(":")[0] for d in compare(got(count=11), want, lr)] == ["params.count"]
+
+
+@pytest.mark.parametrize("plan", PLANS)
+def test_every_plan_passes_the_plan_checks(plan):
+    """Each stored plan loads through coirl.experiments.plan's checks (rows, comparisons, worlds,
+    reuse, choices), so a plan that would be refused at its first run is caught here."""
+    from coirl.experiments.plan import load_plan, plan_jobs
+
+    doc = load_plan(str(REPO / plan))
+    assert len(plan_jobs(doc)) >= len(doc["runs"]) >= 1
