@@ -220,14 +220,17 @@ def test_fingerprint_tolerance_is_per_loss_and_counts_adam_sign_flips():
     10 sign flips of Adam's first step (4 lr each) for a parameter sum; the count exactly."""
     from tests.step_fingerprint import EXACT, compare
 
-    if EXACT:
-        pytest.skip("COIRL_EXACT_REFERENCE=1 compares to the bit")
     want = {"losses": {"train/loss": 2.0, "train/loss_act": 0.04}, "params": {"count": 10, "sum": 1.0}}
 
     def got(loss=2.0, act=0.04, count=10, total=1.0):
         return {"losses": {"train/loss": loss, "train/loss_act": act}, "params": {"count": count, "sum": total}}
 
     lr = 1e-3
+    if EXACT:  # COIRL_EXACT_REFERENCE=1: to the bit, every loss and sum
+        assert compare(got(), want, lr) == []
+        assert [d.split(":")[0] for d in compare(got(act=0.04 + 1e-12, total=1.0 + 1e-12), want, lr)] == [
+            "losses.train/loss_act", "params.sum"]
+        return
     assert compare(got(loss=2.0 * (1 + 9e-5), act=0.04 * (1 + 9e-3), total=1.0 + 39 * lr), want, lr) == []
     assert [d.split(":")[0] for d in compare(got(loss=2.0 * (1 + 2e-4)), want, lr)] == ["losses.train/loss"]
     assert [d.split(":")[0] for d in compare(got(act=0.04 * (1 + 2e-2)), want, lr)] == ["losses.train/loss_act"]
