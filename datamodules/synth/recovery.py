@@ -26,7 +26,8 @@ dropped after that (the world's meta counts the drops). Draws come from their ow
 preset without recovery are bit-identical.
 
 The first keyframe of a clip is a scene start (no history, no T-3 frame), as in any scene; from
-its second keyframe on the history is the recovery itself.
+its second keyframe on the history is the recovery itself. Measured (docs/recovery/results.md):
+at the ladder's budget the clips did not make camera or privileged LAW steer back.
 """
 
 from __future__ import annotations
