@@ -31,7 +31,8 @@ from coirl.datamodules.synth.expert import ExpertError, ego_mover, kinematics_ok
 from coirl.datamodules.synth.frames import global_to_lidar, lidar_xy, rear_from_centre
 from coirl.datamodules.synth.render_setup import JPEG_QUALITY, frame_boxes, scene_renderer
 from coirl.datamodules.synth.rig import LIDAR_ROTATION, LIDAR_TRANSLATION, camera_rig
-from coirl.datamodules.synth.traffic import DT, SIZES, STEPS_PER_KEYFRAME, Mover, Traj, drive, simulate
+from coirl.datamodules.synth.traffic import (DT, KEYFRAME_US, SCENE_SLOT_US, SIZES, STEPS_PER_KEYFRAME, Mover, Traj,
+                                             drive, simulate)
 from coirl.datamodules.synth.world import (
     CITIES, MANEUVER_EXIT, World, Path as WPath, add_world_to_map, build_world, city_of, world_ok)
 from coirl.datamodules.synth.writer import (
@@ -49,7 +50,6 @@ ROUTES = ("left", "right", "straight")
 # The planned route cycle: turns twice as often as straight routes (straight routes still hold
 # S-curves), so that with 9.5 s scenes every command covers >= 15 % of the keyframes.
 ROUTE_CYCLE = ("right", "left", "straight", "right", "left")
-KEYFRAME_US = 500_000  # microseconds between keyframes (2 Hz)
 EVENTS = ("ped_step_out", "cut_in", "hard_brake", "stalled")
 ANNOTATION_RANGE = 60.0  # m around the ego
 
@@ -135,7 +135,7 @@ def plan_scenes(preset: str = "demo", seed: int = 0, scenes: int | None = None,
         events = [e for e in EVENTS if rng.random() < rates.get(e, 0.0)]
         plans.append(ScenePlan(i, f"scene-{i + 1:04d}", loc, route, cin, cout, events,
                                int(rng.integers(2 ** 31)), kf, size, slot,
-                               timestamp0=1_533_000_000_000_000 + i * 100_000_000, road_class=road_class))
+                               timestamp0=1_533_000_000_000_000 + i * SCENE_SLOT_US, road_class=road_class))
     return plans
 
 
@@ -586,7 +586,7 @@ def generate_scene(plan: ScenePlan, root: str, max_attempts: int = 5, recovery=N
 
     Returns a picklable record: ego poses, annotations per keyframe, file names, map layers; with
     ``recovery`` (a :class:`~coirl.datamodules.synth.recovery.RecoverySpec`, for a train scene) also
-    ``clips``, the scene's recovery clips (:func:`~coirl.datamodules.synth.recovery.recovery_clips`).
+    ``clips``, the scene's recovery clips (:func:`recovery_clips`).
     """
     errors = []
     for attempt in range(max_attempts):
@@ -623,6 +623,7 @@ def recovery_clips(plan: ScenePlan, sim: SceneSimulation, sr, root: FsPath, spec
     draw failed the expert's checks is ``{"dropped": True, "recovery": ...}`` (no files)."""
     from coirl.datamodules.synth.recovery import RECOVERY_SLOT_US, RECOVERY_T0_US, draw_clip
 
+    spec.check(plan.keyframes)
     out = []
     for j in range(spec.clips_per_scene):
         info, ego = draw_clip(plan, sim, spec, j)

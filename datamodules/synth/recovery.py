@@ -6,7 +6,7 @@ drifts off it and does not steer back (docs/ladder/results.md: off-road on curve
 failure). A recovery clip gives it labelled states off the path:
 
 1. a start: keyframe ``k0`` of a train scene, the expert's logged rear-axle pose moved sideways by
-   ``d`` m and turned by ``psi`` (:func:`coirl.sim.command.offset_pose`; ``|d|`` uniform in
+   ``d`` m and turned by ``psi`` (:func:`coirl.sim.expert.offset_pose`; ``|d|`` uniform in
    ``lateral_m``, ``|psi|`` uniform in ``yaw_deg``, each sign drawn);
 2. the drive back (:func:`recovery_drive`): from there the closed loop's tracked expert, as
    :func:`coirl.sim.loop.run_scene` drives it: every 0.5 s the plan is the expert's logged lidar
@@ -40,7 +40,7 @@ import numpy as np
 
 from coirl.datamodules.synth.expert import verify_expert
 from coirl.datamodules.synth.frames import centre_from_rear, plan_to_global
-from coirl.datamodules.synth.traffic import STEPS_PER_KEYFRAME, Traj
+from coirl.datamodules.synth.traffic import KEYFRAME_US, SCENE_SLOT_US, STEPS_PER_KEYFRAME, Traj
 from coirl.geometry import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 from coirl.sim.expert import expert_plan, expert_rear_state, offset_pose
 from coirl.sim.tracker import Gains, Limits, track
@@ -48,7 +48,6 @@ from coirl.sim.tracker import Gains, Limits, track
 RECOVERY_STREAM = 104729  # the clips' own generator stream, beside the scene's seed
 RECOVERY_T0_US = 20_000_000  # clip j of a scene starts 20 s + j x slot after the scene's first timestamp
 RECOVERY_SLOT_US = 8_000_000
-SCENE_SLOT_US = 100_000_000  # scenes are this far apart (plan_scenes' timestamp0)
 
 
 @dataclass(frozen=True)
@@ -92,8 +91,8 @@ class RecoverySpec:
         if RECOVERY_T0_US + self.clips_per_scene * RECOVERY_SLOT_US > SCENE_SLOT_US:
             raise ValueError(f"recovery.clips_per_scene {self.clips_per_scene}: at most "
                              f"{(SCENE_SLOT_US - RECOVERY_T0_US) // RECOVERY_SLOT_US} clips fit a scene's time slot")
-        if self.keyframes * 500_000 > RECOVERY_SLOT_US:
-            raise ValueError(f"recovery.keyframes {self.keyframes}: a clip is at most {RECOVERY_SLOT_US // 500_000} keyframes")
+        if self.keyframes * KEYFRAME_US > RECOVERY_SLOT_US:
+            raise ValueError(f"recovery.keyframes {self.keyframes}: a clip is at most {RECOVERY_SLOT_US // KEYFRAME_US} keyframes")
         for name in ("lateral_m", "yaw_deg"):
             lo, hi = getattr(self, name)
             if not 0.0 <= lo <= hi:
@@ -152,8 +151,8 @@ def draw_clip(plan, sim, spec: RecoverySpec, j: int) -> tuple[dict, np.ndarray |
     """Clip ``j`` of a train scene (``plan``, its simulation ``sim``): ``(info, ego)`` with the drive's
     rear-axle states ``ego`` (:func:`recovery_drive`) and ``info`` (the base scene, the clip's index,
     its first keyframe, offsets and attempts); ``ego`` None when every attempt overlapped an agent or
-    left the drivable area (``info["problems"]`` says how the last one failed)."""
-    spec.check(plan.keyframes)
+    left the drivable area (``info["problems"]`` says how the last one failed). ``spec`` is checked
+    by the caller (:meth:`RecoverySpec.check` for the scene's keyframes)."""
     rng = np.random.default_rng([plan.seed, RECOVERY_STREAM, j])
     problems: list[str] = []
     for attempt in range(spec.attempts):

@@ -22,6 +22,8 @@ from coirl.datamodules.synth.world import Path, _wrap
 
 DT = 0.1  # s, simulation step (keyframes every 5 steps = 2 Hz); also the closed loop's control step
 STEPS_PER_KEYFRAME = 5  # simulation steps per keyframe (10 Hz simulation, 2 Hz keyframes)
+KEYFRAME_US = 500_000  # microseconds between keyframes (2 Hz)
+SCENE_SLOT_US = 100_000_000  # microseconds between the first timestamps of consecutive scenes
 A_LAT = 2.5  # m/s^2, lateral acceleration in curves
 OMEGA_MAX = 0.7  # rad/s, yaw-rate bound of vehicles
 B_MAX = 7.0  # m/s^2, hardest braking of every driver (the closed loop's ego included)
