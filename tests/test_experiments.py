@@ -454,9 +454,48 @@ def test_runner_resumes_keeping_finished_runs(tmp_path, monkeypatch):
     plan_file.write_text(yaml.safe_dump(plan))
     ex.run_plan(str(plan_file), str(out))
     assert calls == [("A", 0), ("A", 1)]
+    # a final world driven since (--final) stays on record when a row is added and the plan rerun
+    driven = json.loads((out / "results.json").read_text())
+    driven["final"] = {"date": "2026-12-21 23:00 UTC", "seed": 202, "rows": ["A"]}
+    driven["final_world_baselines"] = {"expert": {"pdms": 0.8}}
+    for r in driven["results"]:
+        r["final_sim"] = {"pdms": 0.1 + r["seed"]} if r["name"] == "A" else None
+    (out / "results.json").write_text(json.dumps(driven))
+    plan["runs"].append({"name": "C", "config": "c.yaml"})
+    plan_file.write_text(yaml.safe_dump(plan))
     calls.clear()
-    ex.run_plan(str(plan_file), str(out), fresh=True)
-    assert len(calls) == 4
+    doc = ex.run_plan(str(plan_file), str(out))
+    assert calls == [("C", 0), ("C", 1)]
+    assert doc["final"] == driven["final"] and doc["final_world_baselines"] == {"expert": {"pdms": 0.8}}
+    assert {(r["name"], r["seed"]): r.get("final_sim") for r in doc["results"]} == {
+        ("A", 0): {"pdms": 0.1}, ("A", 1): {"pdms": 1.1}, ("B", 0): None, ("B", 1): None, ("C", 0): None, ("C", 1): None}
+    calls.clear()
+    doc = ex.run_plan(str(plan_file), str(out), fresh=True)
+    assert len(calls) == 6 and "final" not in doc  # a fresh plan has driven no final world yet
+
+
+def test_order_rows_runs_every_seed_of_a_row_before_the_next(tmp_path):
+    """``order: rows`` lists the jobs row by row in the plan's order (seeds in order within a row,
+    a run's own ``seeds`` kept), so a shard that stops early leaves whole rows; any other order is
+    an error naming the field."""
+    from coirl.config import UserError
+    from coirl.experiments.plan import load_plan, plan_jobs
+
+    plan = {"dataroot": "d", "seeds": [0, 1, 2], "order": "rows",
+            "runs": [{"name": "B", "config": "b.yaml"}, {"name": "A", "config": "a.yaml", "seeds": [0, 2]},
+                     {"name": "C", "config": "c.yaml"}]}
+    path = tmp_path / "plan.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    jobs = plan_jobs(load_plan(str(path)))
+    assert [(s, r["name"]) for s, r in jobs] == [(0, "B"), (1, "B"), (2, "B"), (0, "A"), (2, "A"),
+                                                 (0, "C"), (1, "C"), (2, "C")]
+    plan["order"] = "seeds"
+    path.write_text(yaml.safe_dump(plan))
+    assert [(s, r["name"]) for s, r in plan_jobs(load_plan(str(path)))][:3] == [(0, "B"), (0, "A"), (0, "C")]
+    plan["order"] = "random"
+    path.write_text(yaml.safe_dump(plan))
+    with pytest.raises(UserError, match="order 'random'"):
+        load_plan(str(path))
 
 
 def test_a_run_can_name_its_own_seeds(tmp_path):

@@ -5,6 +5,7 @@ What decides the results (a change reruns the rows it touches, :func:`run_spec`)
     dataroot: data/synth-demo         # created with the preset below if missing
     preset: demo
     seeds: [0, 1]
+    order: seeds                      # job order: seed-major (default) or rows (every seed of a row, row by row)
     common: [configs/experiments/demo_cpu.yaml]       # overlays applied to every run
     runs:
       - {name: LAW, config: configs/law.yaml}
@@ -56,6 +57,8 @@ def load_plan(path: str) -> dict[str, Any]:
     names = [r.get("name") for r in plan["runs"]]
     if len(set(names)) != len(names) or None in names:
         raise UserError(f"{path}: every run needs a unique 'name'")
+    if plan.get("order", "seeds") not in ("seeds", "rows"):
+        raise UserError(f"{path}: order {plan['order']!r}: 'seeds' (seed-major jobs) or 'rows' (row by row)")
     for r in plan["runs"]:
         if "seeds" in r and not set(r["seeds"]) <= set(plan["seeds"]):
             raise UserError(f"{path}: run {r['name']!r}: seeds {r['seeds']} must be among the plan's {plan['seeds']}")
@@ -93,8 +96,14 @@ def load_plan(path: str) -> dict[str, Any]:
 
 
 def plan_jobs(plan: dict) -> list[tuple[int, dict]]:
-    """The plan's (seed, run) jobs, seed-major; a run with its own ``seeds`` runs only those."""
-    return [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
+    """The plan's (seed, run) jobs, seed-major, or row by row with ``order: rows`` (a plan that cannot
+    finish in one sitting then completes whole rows, every seed of each, in the order it lists them);
+    a run with its own ``seeds`` runs only those."""
+    jobs = [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
+    if plan.get("order", "seeds") == "rows":
+        index = {id(run): i for i, run in enumerate(plan["runs"])}
+        jobs.sort(key=lambda job: index[id(job[1])])  # stable: seeds keep their order within a row
+    return jobs
 
 
 def final_rows(plan: dict) -> list[str]:

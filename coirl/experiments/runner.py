@@ -328,6 +328,8 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     ``shard = (I, N)``: run only the jobs ``j`` (seed-major order) with ``j % N == I`` and write
     them to ``results.shard<I>.json``; N processes (one thread each) share the cores, and a
     final run without ``shard`` collects every shard's results and writes the document.
+    A final world already driven (``--final``: ``final``, ``final_world_baselines``) stays on
+    record; rows added since carry no ``final_sim``.
     """
     from coirl.datamodules import build_longtail
 
@@ -336,6 +338,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = list(extra or [])
     t0 = time.time()
+    before = {} if fresh else _read_json(out_dir / "results.json", {})  # read now: partial writes replace it
     done = {json.dumps(r.get("spec"), sort_keys=True): r for r in ([] if fresh else _finished(out_dir))}
     results: list[dict] = []
     others = _reusable(plan)  # read once, not per (run, seed)
@@ -382,8 +385,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
                     longtail_rows.append(row)
     baselines = {}
     if plan.get("test_world"):  # the closed-loop baselines on the test world, once per plan
-        before = json.loads((out_dir / "results.json").read_text()) if (out_dir / "results.json").is_file() else {}
-        baselines = sim_baselines(plan, out_dir, {} if fresh else before.get("test_world_baselines") or {})
+        baselines = sim_baselines(plan, out_dir, before.get("test_world_baselines") or {})
     doc = {
         "plan": plan, "plan_file": plan_path, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "command": "coirl experiments " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["experiments"] else
@@ -391,6 +393,8 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
         "run_seconds": round(sum(r.get("seconds", 0.0) for r in results), 1), "complete": True,
         "results": results, "longtail": longtail_rows, "machine": machine(), "commit": code_commit(),
         "test_world_baselines": baselines, "diagnostics": diagnostics,
+        # a final world already driven (--final) stays on record: rows added since carry no final_sim
+        **{k: before[k] for k in ("final", "final_world_baselines") if k in before},
     }
     atomic_write_text(str(out_dir / "results.json"), json.dumps(doc, indent=1))
     plots = write_plots(results, out_dir)

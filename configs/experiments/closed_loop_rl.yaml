@@ -13,6 +13,7 @@
 dataroot: data/synth-demo
 preset: demo
 seeds: [0, 1, 2, 3, 4]
+order: rows
 common: [configs/experiments/demo_cpu.yaml, configs/experiments/ladder_budget.yaml]
 test_world: {dataroot: data/synth-dev, seed: 101, split: all, open_loop: false}
 final_world: {dataroot: data/synth-final, seed: 202,
@@ -38,16 +39,54 @@ runs:
   - {name: privileged combination H2 pdm control, config: configs/demo_plus.yaml,
      args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history,
             --model.imagination_horizon, "2", --model.reward.kind, pdm, --model.policy_gradient, "false"]}
+  # added 2026-12-22, after the rows above and the final world (these are not driven on it): each
+  # switch alone on top of the combination, the H = 1 rows with privileged perception, and the H = 1
+  # rows' controls. `order: rows` trains them row by row in this order, so a sitting that ends
+  # early leaves whole rows; rows not finished are dropped from the plan and named in the caveats.
+  - {name: privileged combination H2, config: configs/demo_plus.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.imagination_horizon, "2"]}
+  - {name: privileged combination H2 control, config: configs/demo_plus.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.imagination_horizon, "2", --model.policy_gradient, "false"]}
+  - {name: privileged combination pdm, config: configs/demo_plus.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.reward.kind, pdm]}
+  - {name: privileged combination pdm control, config: configs/demo_plus.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.reward.kind, pdm, --model.policy_gradient, "false"]}
+  - {name: camera combination H2, config: configs/demo_plus.yaml, args: [--model.imagination_horizon, "2"]}
+  - {name: camera combination H2 control, config: configs/demo_plus.yaml,
+     args: [--model.imagination_horizon, "2", --model.policy_gradient, "false"]}
+  - {name: camera combination pdm, config: configs/demo_plus.yaml, args: [--model.reward.kind, pdm]}
+  - {name: camera combination pdm control, config: configs/demo_plus.yaml,
+     args: [--model.reward.kind, pdm, --model.policy_gradient, "false"]}
+  - {name: privileged CoIRL-AD, config: configs/coirl.yaml, args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history]}
+  - {name: privileged CoIRL-AD control, config: configs/coirl.yaml, args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.policy_gradient, "false"]}
+  - {name: privileged combination, config: configs/demo_plus.yaml, args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history]}
+  - {name: privileged combination control, config: configs/demo_plus.yaml,
+     args: [--model.perception, privileged, --data.num_past_frames, "0", --model.motion, none, --model.ego_status, history, --model.policy_gradient, "false"]}
+  - {name: camera CoIRL-AD control, config: configs/coirl.yaml, args: [--model.policy_gradient, "false"]}
+  - {name: camera combination control, config: configs/demo_plus.yaml, args: [--model.policy_gradient, "false"]}
 ladder:
   rows: [expert, expert_tracked, camera LAW, camera CoIRL-AD, camera combination, camera combination H2 pdm,
          camera combination H2 pdm control, privileged LAW, privileged combination H2 pdm,
-         privileged combination H2 pdm control, cv]
+         privileged combination H2 pdm control, privileged combination H2, privileged combination H2 control,
+         privileged combination pdm, privileged combination pdm control, camera combination H2,
+         camera combination H2 control, camera combination pdm, camera combination pdm control,
+         privileged CoIRL-AD, privileged CoIRL-AD control, privileged combination, privileged combination control,
+         camera CoIRL-AD control, camera combination control, cv]
   # named before any run: the RL row with both switches against LAW of its perception and against its control
   comparisons:
     - {label: the combination against LAW (cameras), a: camera combination H2 pdm, b: camera LAW}
     - {label: RL's gradient in the combination with both switches (cameras), a: camera combination H2 pdm, b: camera combination H2 pdm control}
     - {label: the combination against LAW (privileged), a: privileged combination H2 pdm, b: privileged LAW}
     - {label: RL's gradient in the combination with both switches (privileged), a: privileged combination H2 pdm, b: privileged combination H2 pdm control}
+    # named 2026-12-22, before any of their runs, after the four above had been read on both worlds
+    - {label: "RL's gradient, H = 2 alone, privileged", a: privileged combination H2, b: privileged combination H2 control}
+    - {label: "RL's gradient, the PDM reward alone, privileged", a: privileged combination pdm, b: privileged combination pdm control}
+    - {label: "RL's gradient, H = 2 alone, cameras", a: camera combination H2, b: camera combination H2 control}
+    - {label: "RL's gradient, the PDM reward alone, cameras", a: camera combination pdm, b: camera combination pdm control}
+    - {label: "RL's gradient, CoIRL-AD at H = 1, privileged", a: privileged CoIRL-AD, b: privileged CoIRL-AD control}
+    - {label: "RL's gradient, the combination at H = 1, privileged", a: privileged combination, b: privileged combination control}
+    - {label: "RL's gradient, CoIRL-AD at H = 1, cameras", a: camera CoIRL-AD, b: camera CoIRL-AD control}
+    - {label: "RL's gradient, the combination at H = 1, cameras", a: camera combination, b: camera combination control}
   # the issue's goal, judged once on the final world (coirl/experiments/goal_report.py)
   goal:
     - {label: cameras, candidate: camera combination H2 pdm, law: camera LAW}
@@ -55,6 +94,14 @@ ladder:
   controls:
     - {row: camera combination H2 pdm, control: camera combination H2 pdm control}
     - {row: privileged combination H2 pdm, control: privileged combination H2 pdm control}
+    - {row: privileged combination H2, control: privileged combination H2 control}
+    - {row: privileged combination pdm, control: privileged combination pdm control}
+    - {row: camera combination H2, control: camera combination H2 control}
+    - {row: camera combination pdm, control: camera combination pdm control}
+    - {row: privileged CoIRL-AD, control: privileged CoIRL-AD control}
+    - {row: privileged combination, control: privileged combination control}
+    - {row: camera CoIRL-AD, control: camera CoIRL-AD control}
+    - {row: camera combination, control: camera combination control}
 sections: [caveats, ladder, ladder_verdicts, ladder_account, ladder_final, ladder_goal, training]
 caveats:
   - "Rows of issue 31's item 4 not in this plan (not run): each switch alone on top of the combination (H = 2 only, the PDM reward only), CoIRL-AD and the combination at H = 1 with privileged perception, and the controls of the H = 1 rows."
