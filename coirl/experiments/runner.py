@@ -318,6 +318,25 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     return int(m.group(1)), int(m.group(2))
 
 
+def _longtail_rows(plan: dict, results: list[dict], out_dir: Path) -> list[dict]:
+    """The plan's ``longtail`` rows: each seed's baseline and model tested again on the keyframes
+    where their L2 (or collisions) is worst (:func:`coirl.datamodules.build_longtail`)."""
+    from coirl.datamodules import build_longtail
+
+    rows: list[dict] = []
+    lt = plan.get("longtail")
+    for seed in plan["seeds"] if lt else []:
+        pair = [r for r in results if r["seed"] == seed and r["name"] in (lt["baseline"], lt["model"])]
+        for kind in ("l2", "collision"):
+            tokens = out_dir / "runs" / f"longtail_{kind}-seed{seed}.txt"
+            toks = build_longtail([r["test_json"] for r in pair], kind, str(tokens))
+            for r in pair:
+                row = {"name": f"{r['name']} (long-tail {kind})", "seed": seed, "n_tokens": len(toks)}
+                row["test"] = _test_on_subset(plan, r, str(tokens), out_dir, f"longtail_{kind}") if toks else {}
+                rows.append(row)
+    return rows
+
+
 def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bool = False,
              shard: tuple[int, int] | None = None) -> dict[str, Any]:
     """Run every (run, seed) of the plan; returns and writes ``<out>/results.json`` and ``results.md``.
@@ -331,8 +350,6 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     A final world already driven (``--final``: ``final``, ``final_world_baselines``) stays on
     record; rows added since carry no ``final_sim``.
     """
-    from coirl.datamodules import build_longtail
-
     plan = load_plan(plan_path)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -371,18 +388,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     diagnostics = run_diagnostics(plan, out_dir, extra, fresh, shard, save_diagnostics)
     if shard:
         return {"plan": plan, "results": results, "complete": False, "diagnostics": diagnostics}
-    longtail_rows: list[dict] = []
-    lt = plan.get("longtail")
-    if lt:
-        for seed in plan["seeds"]:
-            pair = [r for r in results if r["seed"] == seed and r["name"] in (lt["baseline"], lt["model"])]
-            for kind in ("l2", "collision"):
-                tokens = out_dir / "runs" / f"longtail_{kind}-seed{seed}.txt"
-                toks = build_longtail([r["test_json"] for r in pair], kind, str(tokens))
-                for r in pair:
-                    row = {"name": f"{r['name']} (long-tail {kind})", "seed": seed, "n_tokens": len(toks)}
-                    row["test"] = _test_on_subset(plan, r, str(tokens), out_dir, f"longtail_{kind}") if toks else {}
-                    longtail_rows.append(row)
+    longtail_rows = _longtail_rows(plan, results, out_dir)
     baselines = {}
     if plan.get("test_world"):  # the closed-loop baselines on the test world, once per plan
         baselines = sim_baselines(plan, out_dir, before.get("test_world_baselines") or {})
