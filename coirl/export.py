@@ -121,18 +121,26 @@ def quiet_onnx_exporter():
 
 
 def _export_onnx(planner: DeployedPlanner, args: tuple[Tensor, ...], shapes, out: Path) -> Path:
-    """ONNX into a private folder beside ``out`` under ``out``'s own name (so an external-data
-    file is named, and referenced, as ``<out>.data``), then moved into place: the data file
-    first, so the model under ``out`` never names a missing one."""
+    """``planner`` traced to ONNX (the dynamo exporter) and written by :func:`save_onnx`, inline
+    when its weights fit under :data:`ONNX_INLINE_BYTES`."""
+    with quiet_onnx_exporter():
+        program = torch.onnx.export(planner, args, input_names=planner.inputs, output_names=["plan"],
+                                    dynamic_shapes=shapes, dynamo=True, verbose=False)
+    return save_onnx(program, out, inline=weight_bytes(planner) < ONNX_INLINE_BYTES)
+
+
+def save_onnx(program, out: Path, inline: bool) -> Path:
+    """Write a ``torch.onnx.ONNXProgram`` to ``out``: one self-contained file when ``inline``,
+    else the model and its weights in ``<out>.data`` (named in the model under that final name).
+    Through a private folder beside ``out`` under ``out``'s own name, then moved into place: the
+    data file first, so the model under ``out`` never names a missing one."""
     import shutil
     import tempfile
 
-    inline = weight_bytes(planner) < ONNX_INLINE_BYTES
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         with quiet_onnx_exporter():
-            torch.onnx.export(planner, args, str(work / out.name), input_names=planner.inputs, output_names=["plan"],
-                              dynamic_shapes=shapes, dynamo=True, external_data=not inline, verbose=False)
+            program.save(str(work / out.name), external_data=not inline)
         written = sorted(p.name for p in work.iterdir())
         expected = [out.name] if inline else [out.name, out.name + ".data"]
         if written != expected:
