@@ -15,12 +15,14 @@ from tests.test_module import DEMO_LIKE, tiny_module
 
 
 def test_exported_planner_matches_the_eager_module_at_any_batch_size(tmp_path):
-    """The demo's model shape (early fusion, ground motion, backward planning): the exported
-    program holds the encoder and the IL actor only, and agrees with ``CoIRLModule.forward``
-    to 1e-4 m at batch sizes other than the traced one."""
-    m = tiny_module(**DEMO_LIKE).eval()
+    """The exported program holds the encoder and the IL actor only, and agrees with
+    ``CoIRLModule.forward`` to 1e-4 m at batch sizes other than the traced one. The plain tiny
+    planner (no past frames, no ground motion): this is about the program's file, its inputs and
+    its dynamic batch, and its trace takes a third of the demo shape's; the ONNX test below
+    traces the demo's shape (early fusion, ground motion) through the same torch.export."""
+    m = tiny_module().eval()
     planner = DeployedPlanner(m.planner)
-    assert planner.inputs == ["img", "img_past", "lidar2img", "cmd"]
+    assert planner.inputs == ["img", "lidar2img", "cmd"]
     kept = {id(p) for p in planner.parameters()}
     assert kept.isdisjoint(id(p) for p in m.actors["rl"].parameters())
     assert kept.isdisjoint(id(p) for p in m.world_model.parameters())
@@ -28,10 +30,10 @@ def test_exported_planner_matches_the_eager_module_at_any_batch_size(tmp_path):
     assert path.is_file() and not (tmp_path / "planner.partial.pt2").exists()
     program = load_exported(path)
     for B in (1, 3):
-        b = make_batch(B=B, H=56, W=96, past=1, seed=B)
+        b = make_batch(B=B, H=56, W=96, seed=B)
         with torch.no_grad():
             ref = m(b)
-            out = program(b["img"], b["img_past"], b["lidar2img"], b["ego_fut_cmd"])
+            out = program(b["img"], b["lidar2img"], b["ego_fut_cmd"])
         assert out.shape == (B, 6, 2)
         assert (out - ref).abs().max().item() < 1e-4
         assert ref.abs().max().item() > 1e-3  # not a trivially zero plan
