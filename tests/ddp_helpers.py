@@ -1,4 +1,4 @@
-"""Callbacks used inside the 2-rank DDP test (importable by spawned ranks)."""
+"""Callbacks used inside the 2-rank DDP tests (importable in every rank)."""
 
 from __future__ import annotations
 
