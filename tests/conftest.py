@@ -52,17 +52,17 @@ def composed_config(*configs: str, extra: tuple[str, ...] = ()) -> dict:
 # tests out in collection order, so a long test collected last stretched the run by its length
 # while the other worker sat idle (6 min 3 s against 5 min of work per worker, 2026-12-21).
 HEAVY_FIRST = (
-    "tests/test_export.py::test_onnx_planner_over_the_inline_limit",
-    "tests/test_export.py::test_onnx_planner_is_one_file",
+    "tests/test_export.py::test_onnx_planner_inline_or_with_its_data",
     "tests/test_mutations.py::",
-    "tests/test_gpu_check.py::",
     "tests/test_demo_world.py::test_demo_preset_command_shares",
     "tests/test_resume.py::",
-    "tests/test_ddp.py::",
+    "tests/test_gpu_check.py::",
     "tests/test_export.py::test_exported_planner_matches",
-    "tests/test_rewards.py::test_rewards_and_metrics_do_not_import_each_other",
-    "tests/test_release_batch.py::test_two_ranks",
+    "tests/test_ddp.py::",
     "tests/test_experiments.py::test_runner_writes",
+    "tests/test_demo_output.py::test_demo_shaped_run",
+    "tests/test_release_batch.py::test_two_ranks",
+    "tests/test_rewards.py::test_rewards_and_metrics_do_not_import_each_other",
 )
 
 
