@@ -282,6 +282,7 @@ def test_final_world_rows_and_shards_drive_each_checkpoint_once(tmp_path, monkey
     assert sorted(r["seed"] for r in doc["results"] if r.get("final_sim")) == [0, 1, 2, 3, 4]
     assert all(not r.get("final_sim") for r in doc["results"] if r["name"] == "B")
     assert doc["final"]["rows"] == ["A"] and doc["final"]["existed_before"] is False
+    assert doc["final"]["plan_rows"] == [r["name"] for r in plan["runs"]]  # rows added later are told apart
     with pytest.raises(UserError, match=r"final_world.rows: \['C'\] are not runs"):
         path.write_text(yaml.safe_dump({**plan, "final_world": {**plan["final_world"], "rows": ["C"]}}))
         ex.run_final(str(path), str(out))

@@ -452,7 +452,7 @@ def run_final(plan_path: str, out: str, shard: tuple[int, int] | None = None) ->
         existed = ensure_world(plan, fw)
     record = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "dataroot": fw["dataroot"],
               "seed": fw.get("seed"), "existed_before": existed, "commit": code_commit(), "machine": machine(),
-              "rows": final_rows(plan)}
+              "rows": final_rows(plan), "plan_rows": [r["name"] for r in plan["runs"]]}
     final_plan = {**plan, "test_world": fw}
     records = [record]
     for part in sorted(out_dir.glob("final.shard*.json")):  # what shards drove, and when they began
