@@ -1,4 +1,4 @@
-"""Shared fixtures: one tiny synthetic world (8 scenes, 2 per city, 10 keyframes) per session."""
+"""Shared fixtures: one tiny synthetic world (8 scenes, 2 per city, 10 keyframes) per run."""
 
 from __future__ import annotations
 
@@ -18,13 +18,29 @@ TINY_YAML = str(REPO / "tests" / "configs" / "tiny.yaml")
 
 @pytest.fixture(scope="session")
 def tiny_world(tmp_path_factory) -> Path:
-    """A prepared tiny world: ``<root>/v1.0-synth`` and its cache under ``<root>/cache``."""
+    """A prepared tiny world: ``<root>/v1.0-synth`` and its cache under ``<root>/cache``. One per
+    run: under ``pytest -n N`` the first worker to ask writes it into the run's shared base folder
+    (under a lock, marked complete last) and the others read it; tests only read it (a cache that
+    another option needs is written atomically beside the others, datamodules/cache.py)."""
+    import fcntl
+    import shutil
+
     from coirl.datamodules import NuScenesDataModule
     from coirl.datamodules.synth import synthesize
 
-    root = tmp_path_factory.mktemp("tiny_world") / "world"
-    synthesize(root, preset="demo", seed=0, scenes=8, keyframes=10, image_size=(64, 36), workers=2, val_fraction=0.5)
-    NuScenesDataModule(dataroot=str(root), image_size=(64, 36)).prepare_data()
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, shared by its workers (each has its own below it)
+    folder, root = base / "tiny_world", base / "tiny_world" / "world"
+    with open(base / "tiny_world.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder / "complete").is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way: start again
+            folder.mkdir()
+            synthesize(root, preset="demo", seed=0, scenes=8, keyframes=10, image_size=(64, 36), workers=2,
+                       val_fraction=0.5)
+            NuScenesDataModule(dataroot=str(root), image_size=(64, 36)).prepare_data()
+            (folder / "complete").write_text("")
     return root
 
 
