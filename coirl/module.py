@@ -53,7 +53,7 @@ class CoIRLModule(pl.LightningModule):
         backbone: str = "swin_t", backbone_weights: str | None = None,
         small_cnn_channels: tuple[int, ...] = (16, 32, 64, 128), embed_dims: int = 256, num_heads: int = 8,
         ffn_dims: int = 1024, dropout: float = 0.1, queries_per_view: int = 6, depth_bins: int = 64,
-        depth_range: float = 61.2, wm_layers: int = 2, critic_layers: int = 2,
+        depth_range: float = 61.2, wm_layers: int = 2, wm_residual: bool = False, critic_layers: int = 2,
         num_past_frames: int = 0, temporal_fusion: str = "early", perception: str = "cameras",
         # the releases' architecture details (configs/pieces/model_paper.yaml sets them; docs/fidelity.md)
         query_decoder: str = "detr", depth_start: float = 1.0, backbone_dropout: float = 0.0,
@@ -150,7 +150,8 @@ class CoIRLModule(pl.LightningModule):
         them (plain DDP: every built parameter takes part in the backward)."""
         hp, rl = self.hparams, self.strategy.rl
         self.world_model = LatentWorldModel(embed_dims=hp.embed_dims, n_steps=hp.n_steps, num_layers=hp.wm_layers,
-                                            num_heads=hp.num_heads, ffn_dims=hp.ffn_dims, dropout=hp.dropout)
+                                            num_heads=hp.num_heads, ffn_dims=hp.ffn_dims, dropout=hp.dropout,
+                                            residual=hp.wm_residual)
         self.critic = self.reference_critic = None
         if rl is not None and hp.rl_method in CRITIC_METHODS:
             self.critic = Critic(embed_dims=hp.embed_dims, num_layers=hp.critic_layers, num_heads=hp.num_heads,

@@ -202,3 +202,20 @@ def test_demo_plus_trains_one_step_with_imagination_horizon_2(tiny_world, tmp_pa
     assert float(metrics["train/rl/wm_chain_gap_step2"]) >= 0  # the chain's instrument is logged
     assert float(metrics["train/rl/wm_chain_error_step1"]) == pytest.approx(float(metrics["train/rl/wm_error_il"]))
     assert all(torch.isfinite(p).all() for p in cli.model.parameters())
+
+
+def test_wm_residual_reaches_the_world_model_and_one_step_trains_its_change(tiny_world, tmp_path):
+    """``--model.wm_residual true`` through the CLI on the combination row at H = 2: the world
+    model predicts ``s + W x`` with ``W`` zero at the start and moved by the one step (L_wm reaches
+    it); the chain's instruments are logged and finite."""
+    from coirl.cli import run
+    from tests.conftest import cli_args
+
+    extra = ("--trainer.default_root_dir", str(tmp_path), "--test_after_fit", "false", "--model.wm_residual", "true",
+             "--model.imagination_horizon", "2", "--model.group_size", "4", "--diagnostics.every_n_steps", "1")
+    cli = run(["fit", *cli_args(tiny_world, "configs/demo_plus.yaml", extra=extra)])
+    change = cli.model.world_model.change
+    assert cli.trainer.global_step == 1 and cli.model.hparams.wm_residual is True and change is not None
+    assert change.weight.abs().max().item() > 0  # zero before the step
+    metrics = cli.trainer.callback_metrics
+    assert torch.isfinite(metrics["train/rl/wm_chain_gap_step2"]) and torch.isfinite(metrics["train/loss_wm"])

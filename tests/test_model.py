@@ -339,6 +339,39 @@ def test_world_model_fits_fixed_batch() -> None:
     assert losses[-1] < 0.5 * losses[0]
 
 
+def test_residual_world_model_starts_as_the_copy_predictor_and_learns_a_small_change() -> None:
+    """``residual=True`` (model.wm_residual): untrained, the prediction is the current tokens
+    exactly (any trajectory, broadcast shapes too); the direct form's parameters and their draws
+    are unchanged by the switch (the change map is built last); on a next frame that differs from
+    this one by a small trajectory-dependent shift (privileged perception's regime), 30 Adam steps
+    bring the residual form under a tenth of the copy predictor's error while the direct form stays
+    above it."""
+    torch.manual_seed(0)
+    direct = LatentWorldModel(D, **SMALL)
+    torch.manual_seed(0)
+    residual = LatentWorldModel(D, **SMALL, residual=True)
+    shared = dict(direct.named_parameters())
+    assert {n for n, _ in residual.named_parameters()} - set(shared) == {"change.weight", "change.bias"}
+    assert all(torch.equal(p, shared[n]) for n, p in residual.named_parameters() if n in shared)
+    assert direct.change is None
+    tokens, traj = torch.randn(4, 12, D), torch.randn(4, 6, 2)
+    assert torch.equal(residual.eval()(tokens, traj), tokens)
+    assert torch.equal(residual(tokens, torch.randn(4, 3, 6, 2)), tokens[:, None].expand(4, 3, 12, D))
+    target = tokens + 0.01 * torch.tanh(traj.flatten(1)[:, None, :1])  # a small change, set by the plan
+    copy_error = ((tokens - target) ** 2).mean().item()
+    errors = {}
+    for name, wm in (("direct", direct), ("residual", residual)):
+        wm.train()
+        opt = torch.optim.Adam(wm.parameters(), lr=1e-3)
+        for _ in range(30):
+            loss = ((wm(tokens, traj) - target) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        errors[name] = ((wm.eval()(tokens, traj) - target) ** 2).mean().item()
+    assert errors["residual"] < 0.1 * copy_error < errors["direct"], (errors, copy_error)
+
+
 def test_critic_shapes() -> None:
     torch.manual_seed(0)
     critic = Critic(D, **SMALL)

@@ -3,6 +3,13 @@
 Each of the N_t tokens is concatenated with the flattened trajectory (2n numbers, not detached),
 mapped by an MLP ``D+2n -> D -> D -> D`` and refined by a transformer decoder whose target and
 memory are both that sequence; the output are the N_t predicted next-state tokens.
+
+``residual`` (``model.wm_residual``; not the paper's, which is LAW's direct form above): the
+prediction is the current tokens plus a change, ``s' = s + W x`` with ``W`` a linear map that
+starts at zero, so an untrained world model is the copy predictor (next frame = this frame) and
+learns only how the frame changes. Where the latent hardly changes between frames (privileged
+perception: a copy predictor's error is ~1e-4, docs/imagination.md), the direct form has to
+rebuild the whole latent through the MLP and the decoder and predicts worse than copying.
 """
 
 from __future__ import annotations
@@ -45,12 +52,18 @@ class LatentWorldModel(nn.Module):
         num_heads: int = 8,
         ffn_dims: int = 1024,
         dropout: float = 0.1,
+        residual: bool = False,
     ) -> None:
         super().__init__()
         self.n_steps = n_steps
         self.embed_dims = embed_dims
         self.fuse = mlp([embed_dims + 2 * n_steps, embed_dims, embed_dims, embed_dims])
         self.decoder = transformer_decoder(embed_dims, num_heads, ffn_dims, dropout, num_layers)
+        self.change = None  # built last and only when residual: the direct form's parameters and draws stay as they were
+        if residual:
+            self.change = nn.Linear(embed_dims, embed_dims)
+            nn.init.zeros_(self.change.weight)
+            nn.init.zeros_(self.change.bias)
 
     def forward(self, tokens: Tensor, traj: Tensor) -> Tensor:
         if tokens.dim() < 2 or tokens.shape[-1] != self.embed_dims:
@@ -64,4 +77,6 @@ class LatentWorldModel(nn.Module):
         a = traj.reshape(-1, 1, 2 * self.n_steps).expand(-1, n_tok, -1)
         x = self.fuse(torch.cat([s, a.to(s.dtype)], dim=-1))
         x = self.decoder(x, x)
+        if self.change is not None:
+            x = s + self.change(x)
         return x.reshape(*lead, n_tok, self.embed_dims)
