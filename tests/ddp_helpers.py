@@ -1,4 +1,4 @@
-"""Callbacks used inside the 2-rank DDP tests (importable in every rank)."""
+"""Callbacks used inside the 2-rank DDP test (importable by spawned ranks)."""
 
 from __future__ import annotations
 

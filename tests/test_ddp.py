@@ -1,4 +1,4 @@
-"""Two CPU ranks (gloo, forked ranks, plain DDP: no ``find_unused_parameters``): the competition
+"""Two CPU ranks (gloo, ddp_spawn, plain DDP: no ``find_unused_parameters``): the competition
 fires every step, weights stay bit-identical across ranks, and DDP validation metrics equal a
 single-process validation on the same data. ``static_graph`` works too, also for a strategy
 whose steps train different subsets (interval)."""
@@ -24,8 +24,7 @@ def _dm(world) -> NuScenesDataModule:
 
 def _trainer(devices: int, root=None, static_graph: bool = False, **kw) -> pl.Trainer:
     # plain DDP: every parameter must get a gradient in every step (no find_unused_parameters)
-    # forked ranks: a spawned rank re-imports torch and Lightning (the two tests took 50 s spawned, 18 s forked)
-    strategy = DDPStrategy(start_method="fork", static_graph=static_graph) if devices > 1 else "auto"
+    strategy = DDPStrategy(start_method="spawn", static_graph=static_graph) if devices > 1 else "auto"
     return pl.Trainer(accelerator="cpu", devices=devices, strategy=strategy, logger=False, enable_progress_bar=False,
                       enable_model_summary=False, enable_checkpointing=False, default_root_dir=root, **kw)
 

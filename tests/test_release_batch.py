@@ -12,7 +12,7 @@ and the weights after the step, for every parameter.
 * 8 ranks: simulated in-process (8 ranks on 2 CPU cores took 146 s with ``ddp_spawn``): the
   preset's AdamW from ``configure_optimizers``, 8 single-sample backward passes, their gradients
   averaged (DDP's all-reduce mean), one ``clip_grad_norm_``, one step.
-* 2 ranks x 4 with real DDP (forked ranks, gloo): the same module step under DDP.
+* 2 ranks x 4 with real DDP (``ddp_spawn``, gloo): the same module step under DDP.
 
 The 8 samples differ where a per-batch normaliser would show: valid future steps 6, 6, 3, 6, 1,
 6, 4, 2 (``fut_valid_flag`` false below 6), 1 to 4 agents (padded per batch), all three commands.
@@ -65,7 +65,7 @@ def per_sample_ops(module: torch.nn.Module) -> None:
 
 
 class PerSample(pl.Callback):
-    """In every process (the DDP ranks too): the per-sample noise, BatchNorm on running
+    """In every process (``ddp_spawn`` ranks too): the per-sample noise, BatchNorm on running
     statistics, one thread; at the end, rank 0 saves the update (:func:`update_of`) to ``out``."""
 
     def __init__(self, out: str | None = None) -> None:
@@ -128,7 +128,7 @@ def update_of(module: CoIRLModule, opt: torch.optim.Optimizer) -> Update:
 def trainer_update(module: CoIRLModule, devices: int, tmp_path: Path) -> Update:
     """One training step of ``module`` (a copy) on the 8 samples, ``8 / devices`` per device."""
     out = str(tmp_path / f"update_{devices}.pt")
-    strategy = DDPStrategy(start_method="fork") if devices > 1 else "auto"  # no re-import per rank
+    strategy = DDPStrategy(start_method="spawn") if devices > 1 else "auto"
     trainer = pl.Trainer(accelerator="cpu", devices=devices, strategy=strategy, max_steps=1, limit_val_batches=0,
                          logger=False, enable_progress_bar=False, enable_model_summary=False,
                          enable_checkpointing=False, default_root_dir=str(tmp_path), callbacks=[PerSample(out)])
@@ -210,8 +210,8 @@ def test_a_batch_normaliser_breaks_it(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(600)
 def test_two_ranks_at_batch_4_make_the_update_of_one_device_at_batch_8(tmp_path):
-    """The module's own step under DDP (two forked ranks, gloo): the ranks' gradients averaged
-    before the clip and the step, as the release's 8 GPUs. Forked, not spawned: two spawned
-    ranks importing torch and Lightning took 37-52 s on 2 shared cores."""
+    """The module's own step under DDP (ddp_spawn, gloo): the ranks' gradients averaged before
+    the clip and the step, as the release's 8 GPUs (measured 37-52 s on 2 shared cores: two
+    spawned processes importing torch and Lightning)."""
     module = release_module(grad_clip=0.1)
     assert differences(trainer_update(module, 2, tmp_path), trainer_update(module, 1, tmp_path)) == []
