@@ -182,7 +182,7 @@ def worlds_statement(doc: dict) -> str:
         return out + (f" The final world `{fw['dataroot']}` (seed {fw['seed']}) has not been driven: `coirl experiments "
                       "--final` drives it once every run has finished.")
     then = set(final.get("plan_rows") or [r["name"] for r in doc["results"]])  # the plan's rows when it was driven
-    added = sorted({r["name"] for r in doc["results"]} - then, key=[r["name"] for r in doc["results"]].index)
+    added = [n for n in dict.fromkeys(r["name"] for r in doc["results"]) if n not in then]  # in the plan's order
     n_then = sum(r["name"] in then for r in doc["results"])
     return out + (f" The final world `{final['dataroot']}` (seed {final['seed']}) was driven by `--final` on {final['date']}, "
                   f"after all {n_then} runs {'the plan then held ' if added else ''}had finished; it "

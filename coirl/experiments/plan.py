@@ -99,11 +99,9 @@ def plan_jobs(plan: dict) -> list[tuple[int, dict]]:
     """The plan's (seed, run) jobs, seed-major, or row by row with ``order: rows`` (a plan that cannot
     finish in one sitting then completes whole rows, every seed of each, in the order it lists them);
     a run with its own ``seeds`` runs only those."""
-    jobs = [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
     if plan.get("order", "seeds") == "rows":
-        index = {id(run): i for i, run in enumerate(plan["runs"])}
-        jobs.sort(key=lambda job: index[id(job[1])])  # stable: seeds keep their order within a row
-    return jobs
+        return [(seed, run) for run in plan["runs"] for seed in plan["seeds"] if seed in run.get("seeds", plan["seeds"])]
+    return [(seed, run) for seed in plan["seeds"] for run in plan["runs"] if seed in run.get("seeds", plan["seeds"])]
 
 
 def final_rows(plan: dict) -> list[str]:

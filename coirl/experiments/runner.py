@@ -344,7 +344,7 @@ def run_plan(plan_path: str, out: str, extra: list[str] | None = None, fresh: bo
     Resumable: ``results.json`` is rewritten (atomically, ``"complete": false``) after every
     (run, seed), and a (run, seed) whose :func:`run_spec` matches a result already there is
     skipped, so an interrupted plan continues where it stopped (``fresh``: run everything).
-    ``shard = (I, N)``: run only the jobs ``j`` (seed-major order) with ``j % N == I`` and write
+    ``shard = (I, N)``: run only the jobs ``j`` (:func:`plan_jobs` order) with ``j % N == I`` and write
     them to ``results.shard<I>.json``; N processes (one thread each) share the cores, and a
     final run without ``shard`` collects every shard's results and writes the document.
     A final world already driven (``--final``: ``final``, ``final_world_baselines``) stays on
